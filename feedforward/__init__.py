@@ -1,0 +1,1 @@
+"""The feed-forward Motion 3-to-4 network (issue "The feed-forward Motion 3-to-4 network"): not built yet."""

@@ -1,0 +1,201 @@
+"""Meshes and mesh sequences: containers, validation, normalisation, loading.
+
+Vertex count and order are always kept exactly as in the file (the output contract indexes vertices by
+their position in the input). ``colors`` are display-referred (sRGB-encoded) values in [0, 1], the same
+space as video pixels, so that rendered vertex colours compare directly with input frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import MeshError
+
+MAX_VERTICES = 5_000_000
+"""Meshes beyond this are refused before anything is allocated for them."""
+
+DEFAULT_COLOR = (0.7, 0.7, 0.7)
+"""Colour of vertices whose file gives none."""
+
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh with per-vertex colours.
+
+    Shape:
+        vertices: [V, 3] float32; faces: [F, 3] int32; colors: [V, 3] float32 in [0, 1].
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None = None
+    name: str = ""
+
+    def __post_init__(self):
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int32)
+        if self.colors is None:
+            self.colors = np.tile(np.asarray(DEFAULT_COLOR, np.float32), (len(self.vertices), 1))
+        self.colors = np.ascontiguousarray(np.clip(self.colors, 0.0, 1.0), dtype=np.float32)
+        validate_mesh(self.vertices, self.faces, self.colors, self.name)
+
+    @property
+    def num_vertices(self) -> int:
+        return len(self.vertices)
+
+    def vertex_normals(self, vertices: np.ndarray | None = None) -> np.ndarray:
+        """Area-weighted unit vertex normals of these faces over ``vertices`` (default: the rest pose)."""
+        return vertex_normals(self.vertices if vertices is None else vertices, self.faces)
+
+
+@dataclass
+class MeshSequence:
+    """An animated mesh: one position per vertex per frame, shared faces and colours.
+
+    Shape:
+        vertices: [T, V, 3] float32; faces: [F, 3] int32; colors: [V, 3] float32.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    fps: float
+    colors: np.ndarray | None = None
+    name: str = ""
+    times: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
+        if self.vertices.ndim != 3 or self.vertices.shape[-1] != 3 or len(self.vertices) == 0:
+            raise MeshError(f"sequence vertices must have shape [T, V, 3] with T >= 1, got {self.vertices.shape}")
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise MeshError(f"sequence fps must be a positive number, got {self.fps}")
+        self.fps = float(self.fps)
+        rest = Mesh(self.vertices[0], self.faces, self.colors, self.name)
+        self.faces, self.colors = rest.faces, rest.colors
+        if not np.isfinite(self.vertices).all():
+            bad = int(np.argwhere(~np.isfinite(self.vertices).all(axis=(1, 2)))[0, 0])
+            raise MeshError(f"sequence {self.name or ''} has NaN or infinite vertices in frame {bad}".replace("  ", " "))
+        if self.times is None:
+            self.times = np.arange(len(self.vertices), dtype=np.float64) / self.fps
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.vertices)
+
+    def rest_mesh(self) -> Mesh:
+        return Mesh(self.vertices[0], self.faces, self.colors, self.name)
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """``x -> (x - center) * scale``: bounding-box centre to the origin, largest extent to 1.
+
+    The Motion 3-to-4 convention (objects inside [-0.5, 0.5]^3); kept so that every output can be
+    mapped back to the input mesh's own coordinates.
+    """
+
+    center: tuple[float, float, float]
+    scale: float
+
+    @classmethod
+    def fit(cls, vertices: np.ndarray) -> "Normalization":
+        lo, hi = vertices.min(axis=0).astype(np.float64), vertices.max(axis=0).astype(np.float64)
+        extent = float((hi - lo).max())
+        if not np.isfinite(extent) or extent <= 0:
+            raise MeshError("mesh has zero extent: all vertices coincide")
+        return cls(center=tuple((lo + hi) / 2), scale=1.0 / extent)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return ((np.asarray(points, np.float64) - self.center) * self.scale).astype(np.float32)
+
+    def invert(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, np.float64) / self.scale + self.center).astype(np.float32)
+
+
+def validate_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None, name: str = "") -> None:
+    """Raise :class:`MeshError` unless the arrays form a usable triangle mesh."""
+    label = f"mesh {name}: " if name else "mesh: "
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise MeshError(f"{label}vertices must have shape [V, 3], got {vertices.shape}")
+    if len(vertices) == 0:
+        raise MeshError(f"{label}has no vertices")
+    if len(vertices) > MAX_VERTICES:
+        raise MeshError(f"{label}{len(vertices)} vertices exceed the limit of {MAX_VERTICES}")
+    if not np.isfinite(vertices).all():
+        raise MeshError(f"{label}has NaN or infinite vertex coordinates")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise MeshError(f"{label}faces must have shape [F, 3] (triangles), got {faces.shape}")
+    if len(faces) == 0:
+        raise MeshError(f"{label}has no faces")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError(f"{label}face indices out of range [0, {len(vertices)})")
+    if colors is not None and colors.shape != vertices.shape:
+        raise MeshError(f"{label}colors must have shape {vertices.shape}, got {colors.shape}")
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals. Shape: vertices [V, 3], faces [F, 3] -> [V, 3]."""
+    v = np.asarray(vertices, np.float64)
+    tri = v[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area: area weighting
+    normals = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], face_n)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return (normals / np.where(length > 0, length, 1.0)).astype(np.float32)
+
+
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    c = np.clip(c, 0.0, 1.0)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def load_mesh(path: str | Path) -> Mesh:
+    """Load a static mesh (.glb, .gltf incl. Draco, .obj, .ply) with vertex order kept.
+
+    glTF assets are returned in their default pose (node transforms applied, skinning evaluated with the
+    joints' rest transforms, default morph weights); several primitives are concatenated in scene order.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise MeshError(f"mesh file not found: {path}")
+    if not path.is_file():
+        raise MeshError(f"mesh path is not a file: {path}")
+    suffix = path.suffix.lower()
+    if suffix in (".glb", ".gltf"):
+        from .gltf import GltfAsset
+
+        return GltfAsset(path).rest_mesh()
+    if suffix in (".obj", ".ply"):
+        return _load_with_trimesh(path)
+    raise MeshError(f"unsupported mesh format {suffix or '(none)'} for {path}; use one of {', '.join(MESH_SUFFIXES)}")
+
+
+def _load_with_trimesh(path: Path) -> Mesh:
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), process=False, maintain_order=True, force="mesh")
+    except Exception as exc:  # trimesh raises many unrelated types on corrupt files
+        raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}".rstrip(": ")) from None
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise MeshError(f"cannot read mesh {path}: no triangle geometry found")
+    vertices = np.asarray(loaded.vertices, np.float32)
+    faces = np.asarray(loaded.faces, np.int64).reshape(-1, 3)
+    colors = None
+    visual = loaded.visual
+    try:
+        if visual is not None and visual.kind == "texture":
+            visual = visual.to_color()
+        if visual is not None and visual.kind in ("vertex", "face"):
+            vc = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
+            if len(vc) == len(vertices):
+                colors = vc
+    except Exception:
+        colors = None  # a broken material should not make the geometry unusable
+    return Mesh(vertices, faces, colors, name=path.stem)

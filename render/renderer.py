@@ -1,0 +1,299 @@
+"""Differentiable rendering of vertex-coloured animated meshes with Mitsuba 3, as torch operations.
+
+What is rendered: noise-free albedo on black. The mesh is an ``area`` emitter whose radiance is the
+per-vertex colour (``mesh_attribute``) over a black BSDF, so a pixel shows the colour of the surface it
+sees, antialiased, with no lighting. The silhouette (coverage in [0, 1]) is the same scene with white
+vertex colours.
+
+How gradients flow: :class:`MeshRenderFunction` is a ``torch.autograd.Function``. Its forward renders every
+(frame, camera) pair without AD (the ``direct`` integrator, RGBA film: colour and coverage in one pass).
+Its backward replays each pair through ``direct_projective.render_backward``, which adds the boundary
+(visibility) term that plain ``prb`` lacks, with the incoming image gradient, and reads the vertex
+gradient back. This avoids two measured pitfalls of wrapping several renders in ``dr.wrap`` (gradients
+silently zeroed or crossed between frames when renders share one backward, or when frames mutate one
+scene; see MITSUBA_NOTES.md): here each frame's geometry is set right before its own backward replay.
+:func:`render_wrapped` shows the plain ``dr.wrap`` bridge for one frame and is tested to agree.
+
+Mitsuba parameter names (``vertex_positions``, ``vertex_color``, ``to_world``) live only in this module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from . import backend
+from .camera import Camera
+from .errors import CameraError, InputError
+from .io.mesh import validate_mesh
+
+_MESH = "mesh"
+_POSITIONS = f"{_MESH}.vertex_positions"
+_COLORS = f"{_MESH}.vertex_color"
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    spp: int = 4
+    """Samples per pixel of the forward (primal) image."""
+    sppc: int = 1
+    """Backward samples per pixel for the interior (continuous) derivative of the colour image."""
+    sppp: int = 1
+    """Backward samples per pixel for the boundary (projective) derivative; the dominant cost."""
+    sppi: int = 0
+    """Indirect-visibility samples; 0 loses nothing in these purely emissive scenes."""
+    silhouette_sppc: int = 0
+    """Interior samples of the silhouette backward; its interior derivative is zero (constant white)."""
+    variant: str | None = None
+    """Mitsuba variant: llvm_ad_rgb, cuda_ad_rgb or auto (None: MESH4D_VARIANT, else auto)."""
+    threads: int | None = None
+    """Dr.Jit worker threads on the CPU (None: one per core)."""
+    seed: int = 0
+    """Base seed; every render call advances it, so runs are reproducible and frames decorrelated."""
+
+    def __post_init__(self):
+        for name in ("spp", "sppp"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"render {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("sppc", "sppi", "silhouette_sppc"):
+            if int(getattr(self, name)) < 0:
+                raise InputError(f"render {name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass
+class RenderOutput:
+    """Shape: rgb [T, C, H, W, 3] and alpha [T, C, H, W], in [0, 1] on black."""
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+
+
+@dataclass
+class _State:
+    scene: object
+    params: object
+    size: tuple[int, int]
+    extra: dict = field(default_factory=dict)
+
+
+class Renderer:
+    """Renders one mesh topology with fixed vertex colours for any vertex positions and cameras.
+
+    Args:
+        faces: [F, 3] integer triangle indices.
+        colors: [V, 3] vertex colours in [0, 1].
+        config: sampling and backend settings.
+    """
+
+    def __init__(self, faces: np.ndarray, colors: np.ndarray, config: RenderConfig | None = None):
+        self.config = config or RenderConfig()
+        self.faces = np.ascontiguousarray(faces, np.int32)
+        self.colors = np.ascontiguousarray(colors, np.float32)
+        if self.colors.ndim != 2 or self.colors.shape[1] != 3:
+            raise InputError(f"colors must have shape [V, 3], got {self.colors.shape}")
+        self.num_vertices = len(self.colors)
+        # Mitsuba does not validate indices (stale faces corrupted memory in a measured case): check first.
+        validate_mesh(np.zeros((self.num_vertices, 3), np.float32), self.faces)
+        self.mi = backend.mitsuba(self.config.variant, self.config.threads)
+        self.dr = backend.drjit()
+        self._state: _State | None = None
+        self._calls = 0
+        mi = self.mi
+        self._forward_integrator = mi.load_dict({"type": "direct"})
+        self._rgb_integrator = mi.load_dict({"type": "direct_projective", "sppc": int(self.config.sppc),
+                                             "sppp": int(self.config.sppp), "sppi": int(self.config.sppi)})
+        self._silhouette_integrator = mi.load_dict({"type": "direct_projective",
+                                                    "sppc": int(self.config.silhouette_sppc),
+                                                    "sppp": int(self.config.sppp), "sppi": int(self.config.sppi)})
+        self._white = mi.Float(np.ones(self.num_vertices * 3, np.float32))
+        self._color_values = mi.Float(self.colors.ravel())
+
+    # --- scene management ------------------------------------------------------------------------
+    def _build(self, width: int, height: int) -> _State:
+        mi = self.mi
+        props = mi.Properties()
+        props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}})
+        props["emitter"] = mi.load_dict({"type": "area", "radiance": {"type": "mesh_attribute",
+                                                                      "name": "vertex_color"}})
+        mesh = mi.Mesh(_MESH, self.num_vertices, len(self.faces), props=props,
+                       has_vertex_normals=False, has_vertex_texcoords=False)
+        mesh.add_attribute("vertex_color", 3, self.colors.ravel())
+        mp = mi.traverse(mesh)
+        mp["faces"] = mi.UInt32(self.faces.astype(np.uint32).ravel())
+        mp["vertex_positions"] = mi.Float(np.zeros(self.num_vertices * 3, np.float32))
+        mp.update()
+        scene = mi.load_dict({
+            "type": "scene",
+            "sensor": {"type": "perspective", "fov": 40.0, "fov_axis": "x", "near_clip": 1e-3, "far_clip": 1e4,
+                       "film": {"type": "hdrfilm", "width": width, "height": height, "pixel_format": "rgba",
+                                "sample_border": True, "rfilter": {"type": "box"}}},
+            _MESH: mesh,
+        })
+        return _State(scene, mi.traverse(scene), (width, height))
+
+    def _ensure(self, cameras: Sequence[Camera]) -> _State:
+        sizes = {(c.width, c.height) for c in cameras}
+        if len(sizes) != 1:
+            raise CameraError(f"cameras of one render call must share a resolution, got {sorted(sizes)}")
+        size = sizes.pop()
+        if self._state is None or self._state.size != size:
+            self._state = None  # live scenes slow every render down: keep one
+            self._state = self._build(*size)
+        return self._state
+
+    def _set_camera(self, state: _State, camera: Camera) -> None:
+        mi = self.mi
+        state.params["sensor.to_world"] = mi.ScalarTransform4f().look_at(
+            origin=list(camera.position), target=list(camera.target), up=list(camera.up))
+        state.params["sensor.x_fov"] = float(camera.fov_deg)
+        state.params.update()
+
+    def _set_positions(self, state: _State, positions, grad: bool = False):
+        value = self.mi.Float(np.ascontiguousarray(positions, np.float32).ravel())
+        if grad:
+            self.dr.enable_grad(value)
+        state.params[_POSITIONS] = value
+        state.params.update()
+        return value
+
+    def _set_colors(self, state: _State, white: bool) -> None:
+        state.params[_COLORS] = self._white if white else self._color_values
+        state.params.update()
+
+    def _next_seed(self) -> int:
+        self._calls += 1
+        return (self.config.seed * 1_000_003 + self._calls * 7919) % (2**31)
+
+    # --- forward / backward ----------------------------------------------------------------------
+    def _check(self, vertices: np.ndarray) -> None:
+        if vertices.ndim != 3 or vertices.shape[1:] != (self.num_vertices, 3):
+            raise InputError(f"vertices must have shape [T, {self.num_vertices}, 3], got {tuple(vertices.shape)}")
+        if not np.isfinite(vertices).all():
+            raise InputError("vertices contain NaN or infinite values")
+
+    def render_numpy(self, vertices: np.ndarray, cameras: Camera | Sequence[Camera],
+                     spp: int | None = None, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Forward-only fast path (data generation). Shape: vertices [T, V, 3] or [V, 3] ->
+        (rgb [T, C, H, W, 3], alpha [T, C, H, W]) float32 numpy arrays. A fixed ``seed`` gives the
+        same sample pattern on every call (finite differences need that)."""
+        vertices = np.asarray(vertices, np.float32)
+        if vertices.ndim == 2:
+            vertices = vertices[None]
+        cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
+        self._check(vertices)
+        state = self._ensure(cameras)
+        w, h = state.size
+        out = np.empty((len(vertices), len(cameras), h, w, 4), np.float32)
+        seed = self._next_seed() if seed is None else int(seed)
+        with self.dr.suspend_grad():
+            self._set_colors(state, white=False)
+            for t, frame in enumerate(vertices):
+                self._set_positions(state, frame)
+                for c, camera in enumerate(cameras):
+                    self._set_camera(state, camera)
+                    image = self.mi.render(state.scene, integrator=self._forward_integrator,
+                                           spp=int(spp or self.config.spp), seed=seed + t * 131 + c)
+                    out[t, c] = np.asarray(image)
+        return np.clip(out[..., :3], 0.0, None), np.clip(out[..., 3], 0.0, 1.0)
+
+    def render(self, vertices: torch.Tensor, cameras: Camera | Sequence[Camera]) -> RenderOutput:
+        """Differentiable render. Shape: vertices [T, V, 3] (or [V, 3]) -> rgb [T, C, H, W, 3], alpha [T, C, H, W].
+
+        Gradients reach ``vertices`` from both outputs. All cameras must share a resolution.
+        """
+        squeeze = vertices.ndim == 2
+        if squeeze:
+            vertices = vertices[None]
+        cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
+        rgb, alpha = MeshRenderFunction.apply(vertices, self, tuple(cameras))
+        return RenderOutput(rgb, alpha)
+
+    def _backward(self, vertices: np.ndarray, cameras: Sequence[Camera], grad_rgb: np.ndarray | None,
+                  grad_alpha: np.ndarray | None) -> np.ndarray:
+        state = self._ensure(cameras)
+        w, h = state.size
+        grad = np.zeros_like(vertices, dtype=np.float32)
+        seed = self._next_seed()
+        zeros = np.zeros((h, w, 4), np.float32)
+        passes = []
+        if grad_rgb is not None:
+            passes.append((False, self._rgb_integrator, grad_rgb))
+        if grad_alpha is not None:
+            passes.append((True, self._silhouette_integrator, grad_alpha))
+        for t in range(len(vertices)):
+            active = [(white, integ, g) for white, integ, g in passes if np.any(g[t])]
+            if not active:
+                continue
+            # one geometry update (BVH rebuild) per frame, shared by the colour and silhouette passes
+            x = self._set_positions(state, vertices[t], grad=True)
+            for white, integrator, g in active:
+                self._set_colors(state, white=white)
+                for c, camera in enumerate(cameras):
+                    if not np.any(g[t, c]):
+                        continue
+                    self._set_camera(state, camera)
+                    g_in = zeros.copy()
+                    if white:
+                        g_in[..., 0] = g[t, c]  # white emitter: every colour channel equals coverage
+                    else:
+                        g_in[..., :3] = g[t, c]
+                    integrator.render_backward(state.scene, state.params, self.mi.TensorXf(g_in),
+                                               sensor=0, seed=seed + t * 131 + c, spp=0)
+            grad[t] = np.asarray(self.dr.grad(x)).reshape(-1, 3)
+            self.dr.disable_grad(x)
+        self._set_colors(state, white=False)
+        with self.dr.suspend_grad():
+            self._set_positions(state, vertices[-1])
+        return grad
+
+
+class MeshRenderFunction(torch.autograd.Function):
+    """torch op: vertices [T, V, 3] -> (rgb [T, C, H, W, 3], alpha [T, C, H, W]); see the module docstring."""
+
+    @staticmethod
+    def forward(ctx, vertices: torch.Tensor, renderer: Renderer, cameras: tuple):
+        ctx.set_materialize_grads(False)
+        v = vertices.detach().cpu().numpy().astype(np.float32)
+        rgb, alpha = renderer.render_numpy(v, cameras)
+        ctx.renderer, ctx.cameras = renderer, cameras
+        ctx.save_for_backward(vertices)
+        return (torch.from_numpy(rgb).to(vertices.device, vertices.dtype),
+                torch.from_numpy(alpha).to(vertices.device, vertices.dtype))
+
+    @staticmethod
+    def backward(ctx, grad_rgb, grad_alpha):
+        (vertices,) = ctx.saved_tensors
+        if grad_rgb is None and grad_alpha is None:
+            return None, None, None
+        v = vertices.detach().cpu().numpy().astype(np.float32)
+        as_np = (lambda g: None if g is None else g.detach().cpu().numpy().astype(np.float32))
+        grad = ctx.renderer._backward(v, ctx.cameras, as_np(grad_rgb), as_np(grad_alpha))
+        return torch.from_numpy(grad).to(vertices.device, vertices.dtype), None, None
+
+
+def render_wrapped(renderer: Renderer, vertices: torch.Tensor, camera: Camera, silhouette: bool = False,
+                   spp: int | None = None) -> torch.Tensor:
+    """One frame, one camera, through ``dr.wrap`` and ``mi.render`` with AD (the reference bridge).
+
+    Shape: vertices [V, 3] -> image [H, W, 3] (RGB, or white coverage when ``silhouette``). Use at most one
+    such call per torch ``backward()`` (MITSUBA_NOTES.md); :meth:`Renderer.render` has no such limit.
+    """
+    dr, mi = renderer.dr, renderer.mi
+    state = renderer._ensure([camera])
+    renderer._set_camera(state, camera)
+    renderer._set_colors(state, white=silhouette)
+    integrator = renderer._silhouette_integrator if silhouette else renderer._rgb_integrator
+    seed = renderer._next_seed()
+
+    @dr.wrap(source="torch", target="drjit")
+    def _render(flat):
+        state.params[_POSITIONS] = flat.array if hasattr(flat, "array") else flat
+        state.params.update()
+        image = mi.render(state.scene, state.params, integrator=integrator, spp=int(spp or renderer.config.spp),
+                          seed=seed)
+        return image[..., :3]
+
+    return _render(vertices.reshape(-1))
