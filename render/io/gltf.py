@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import math
+import struct
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,8 +122,11 @@ class GltfAsset:
         self.path = Path(path)
         if not self.path.is_file():
             raise MeshError(f"mesh file not found: {self.path}")
+        self._check_header()
         try:
-            gltf = pygltflib.GLTF2().load(str(self.path))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # pygltflib warns on odd chunks; we report errors ourselves
+                gltf = pygltflib.GLTF2().load(str(self.path))
         except Exception as exc:
             raise MeshError(f"cannot read glTF {self.path}: {type(exc).__name__}: {exc}") from None
         if gltf is None or not isinstance(gltf.asset, pygltflib.Asset):
@@ -133,6 +139,28 @@ class GltfAsset:
             raise
         except Exception as exc:  # truncated buffers, bad indices, ... in a file we did not write
             raise MeshError(f"cannot read glTF {self.path}: {type(exc).__name__}: {exc}") from None
+
+    def _check_header(self) -> None:
+        """Refuse files that are not glTF before pygltflib half-parses them."""
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as fh:
+            head = fh.read(20)
+        if self.path.suffix.lower() == ".glb" or head[:4] == b"glTF":
+            if len(head) < 20 or head[:4] != b"glTF":
+                raise MeshError(f"cannot read glTF {self.path}: not a binary glTF file (bad magic)")
+            version, length = struct.unpack("<II", head[4:12])
+            chunk_length, chunk_type = struct.unpack("<II", head[12:20])
+            if version != 2:
+                raise MeshError(f"cannot read glTF {self.path}: glTF version {version}, expected 2")
+            if length > size:
+                raise MeshError(f"cannot read glTF {self.path}: truncated ({size} of {length} bytes)")
+            if chunk_type != 0x4E4F534A or 20 + chunk_length > size:
+                raise MeshError(f"cannot read glTF {self.path}: corrupt JSON chunk")
+        else:
+            try:
+                json.loads(self.path.read_text(encoding="utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise MeshError(f"cannot read glTF {self.path}: invalid JSON ({exc})") from None
 
     # --- raw data --------------------------------------------------------------------------------
     def _buffer(self, index: int) -> bytes:
@@ -506,7 +534,8 @@ class GltfAsset:
         channels = self._channels(index)
         start = min(c[2][0] for c in channels)
         end = max(c[2][-1] for c in channels)
-        count = int(math.floor((end - start) * fps + 1e-6)) + 1
+        # key times are float32: a clip of 300 frames may end a hair before its last frame time
+        count = int(math.floor((end - start) * fps + 1e-3)) + 1
         if count > max_frames:
             raise AnimationError(f"clip would have {count} frames at {fps} fps, more than {max_frames}")
         times = start + np.arange(count) / fps

@@ -1,0 +1,15 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ASSETS = ROOT.parent / "shared" / "assets"
+
+
+@pytest.fixture
+def assets() -> Path:
+    if not (ASSETS / "Fox.glb").is_file():
+        pytest.skip("../shared/assets is not present")
+    return ASSETS

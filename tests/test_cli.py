@@ -1,0 +1,69 @@
+"""render-demo end to end, and its handling of bad input (one line, exit code 2, no output)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from render.io.gltf import load_animation
+from render.io.video import read_video
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "wiggle.glb"
+
+
+def run(*args, cwd=None):
+    exe = shutil.which("render-demo", path=str(Path(sys.executable).parent))
+    cmd = [exe] if exe else [sys.executable, "-m", "render.cli"]
+    return subprocess.run(cmd + [str(a) for a in args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    result = run(EXAMPLE, "--out", out, "--size", 48, "--spp", 2, "--fps", 6, "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["animation.glb", "config.json", "sequence.npz", "views.mp4"]
+    source = load_animation(EXAMPLE, fps=6)
+    with np.load(out / "sequence.npz") as data:
+        np.testing.assert_allclose(data["vertices"], source.vertices, atol=1e-6)  # input coordinates kept
+    video = read_video(out / "views.mp4")
+    assert video.num_frames == source.num_frames and video.frames.shape[1:3] == (48, 4 * 48)
+    report = json.loads((out / "config.json").read_text())
+    assert report["config"]["size"] == 48 and report["frames"] == source.num_frames
+    # an existing output is kept without --overwrite
+    again = run(EXAMPLE, "--out", out, "--size", 48, "--quiet")
+    assert again.returncode == 2 and "exists" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    assert (out / "views.mp4").stat().st_size > 0
+
+
+@pytest.mark.parametrize("args,message", [
+    (["missing.glb"], "not found"),
+    (["{bad}"], "cannot read glTF"),
+    (["{example}", "--size", "5"], "--size"),
+    (["{example}", "--spp", "0"], "--spp"),
+    (["{example}", "--fps", "nan"], "--fps"),
+    (["{example}", "--size", "abc"], "invalid int"),
+    (["{example}", "--clip", "nope"], "no clip"),
+    (["{example}", "--camera", "{badcam}"], "cannot read camera"),
+    (["{example}", "--bogus"], "unrecognized"),
+    (["{example}", "--max-frames", "3"], "more than 3 frames"),
+])
+def test_bad_input_gives_one_line_and_exit_code_2(tmp_path, args, message):
+    bad = tmp_path / "bad.glb"
+    bad.write_bytes(b"glTF\x02\x00\x00\x00" + b"\x01" * 40)
+    badcam = tmp_path / "cam.json"
+    badcam.write_text("{not json")
+    args = [a.format(example=EXAMPLE, bad=bad, badcam=badcam) for a in args]
+    out = tmp_path / "out"
+    result = run(*args, "--out", out, "--quiet", cwd=tmp_path)
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+    assert not out.exists() and not list(tmp_path.glob(".out*"))

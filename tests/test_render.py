@@ -1,0 +1,235 @@
+"""The differentiable renderer: gradients against finite differences, analytic areas, recovery, colours."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from render.camera import Camera, default_camera
+from render.errors import CameraError, InputError, MeshError
+from render.renderer import RenderConfig, Renderer, render_wrapped
+
+
+def sphere(subdivisions: int, radius: float, center=(0.0, 0.0, 0.0)):
+    s = trimesh.creation.icosphere(subdivisions, radius=radius)
+    v = np.asarray(s.vertices, np.float32) + np.asarray(center, np.float32)
+    colors = (0.5 + 0.5 * np.asarray(s.vertices) / radius).astype(np.float32)
+    return v, np.asarray(s.faces), colors
+
+
+def smooth_weights(h: int, w: int, channels: int | None = None, seed: int = 0) -> torch.Tensor:
+    """A low-frequency weight image: pixel-scale noise in the weights would swamp finite differences."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w] / max(h, w)
+    shape = (h, w) if channels is None else (h, w, channels)
+    out = np.zeros(shape)
+    for c in range(1 if channels is None else channels):
+        a, b, p, q = rng.uniform(1, 3, 4)
+        field = np.sin(a * 2 * x + p) * np.cos(b * 2 * y + q) + 0.5 * x
+        if channels is None:
+            out = field
+        else:
+            out[..., c] = field
+    return torch.tensor(out, dtype=torch.float32)
+
+
+def sphere_silhouette_area(radius: float, camera: Camera, center) -> float:
+    """Area in pixels of a sphere's perspective image: an ellipse, the cut of its tangent cone.
+
+    Cone half-angle a = asin(r / d), axis at angle theta to the optical axis; on the image plane at focal
+    length f the semi-axes are f sin(a) cos(a) / (cos^2 theta - sin^2 a) and f sin(a) / sqrt(cos^2 theta - sin^2 a).
+    """
+    rel = np.asarray(center, np.float64) - np.asarray(camera.position)
+    d = np.linalg.norm(rel)
+    a = math.asin(radius / d)
+    cos_t = float(np.dot(rel / d, camera.basis()[2]))
+    f = camera.focal_px
+    denom = cos_t ** 2 - math.sin(a) ** 2
+    return math.pi * (f * math.sin(a) * math.cos(a) / denom) * (f * math.sin(a) / math.sqrt(denom))
+
+
+# --- gradients -----------------------------------------------------------------------------------
+
+def _loss(rgb, alpha, w_rgb, w_alpha, which):
+    if which == "rgb":
+        return (rgb[0, 0] * w_rgb).sum()
+    return (alpha[0, 0] * w_alpha).sum()
+
+
+@pytest.mark.parametrize("which", ["rgb", "silhouette"])
+def test_vertex_gradients_match_central_finite_differences(which):
+    v, f, c = sphere(1, 0.35)  # 42 vertices
+    cam = default_camera(64, 64)
+    renderer = Renderer(f, c, RenderConfig(spp=4, sppc=16, sppp=16, seed=1))
+    w_rgb, w_alpha = smooth_weights(64, 64, 3), smooth_weights(64, 64)
+
+    x = torch.tensor(v, requires_grad=True)
+    grads = []
+    for _ in range(6):
+        out = renderer.render(x, cam)
+        x.grad = None
+        _loss(out.rgb, out.alpha, w_rgb, w_alpha, which).backward()
+        grads.append(x.grad.numpy().copy())
+    ad = np.mean(grads, axis=0)
+
+    def loss_at(vertices):
+        rgb, alpha = renderer.render_numpy(vertices, cam, spp=1024, seed=7)
+        return float(_loss(torch.from_numpy(rgb), torch.from_numpy(alpha), w_rgb, w_alpha, which))
+
+    eps = 4e-3
+    # The rigid translation (sum of vertex gradients) plus single vertices on and inside the silhouette.
+    uv, _ = cam.project(torch.tensor(v))
+    radial = np.linalg.norm(v[:, :2], axis=1)
+    rim = int(np.argmax(radial * (v[:, 2] > -0.05)))
+    front = int(np.argmax(v[:, 2]))
+    checks = []
+    for axis in range(3):
+        d = np.zeros(3, np.float32)
+        d[axis] = eps
+        fd = (loss_at(v + d) - loss_at(v - d)) / (2 * eps)
+        checks.append(("translation", axis, ad[:, axis].sum(), fd))
+    for vertex in (rim, front):
+        for axis in range(3):
+            d = np.zeros_like(v)
+            d[vertex, axis] = eps
+            fd = (loss_at(v + d) - loss_at(v - d)) / (2 * eps)
+            checks.append((f"vertex {vertex}", axis, ad[vertex, axis], fd))
+    # Relative to the largest component of each group: the silhouette has no interior term, so the
+    # front vertex's gradients there are exactly zero in both estimates.
+    scales = {name: max(abs(fd) for n, _, _, fd in checks if n == name) for name, _, _, _ in checks}
+    assert scales["translation"] > 0 and scales[f"vertex {rim}"] > 0
+    for name, axis, a, fd in checks:
+        scale = max(scales[name], 1e-3 * scales["translation"])
+        assert abs(a - fd) <= 0.08 * scale, f"{which} {name} axis {axis}: AD {a:.4f} vs FD {fd:.4f}"
+
+
+def test_wrapped_bridge_agrees_with_renderer():
+    v, f, c = sphere(1, 0.35)
+    cam = default_camera(48, 48)
+    renderer = Renderer(f, c, RenderConfig(spp=8, sppc=8, sppp=8))
+    w = smooth_weights(48, 48)
+    x = torch.tensor(v, requires_grad=True)
+    ours, wrapped = [], []
+    for _ in range(6):
+        x.grad = None
+        (renderer.render(x, cam).alpha[0, 0] * w).sum().backward()
+        ours.append(x.grad.sum(0).numpy())
+        x.grad = None
+        (render_wrapped(renderer, x, cam, silhouette=True, spp=8)[..., 0] * w).sum().backward()
+        wrapped.append(x.grad.sum(0).numpy())
+    a, b = np.mean(ours, 0), np.mean(wrapped, 0)
+    assert np.abs(a - b).max() <= 0.08 * np.abs(b).max(), (a, b)
+
+
+def test_several_frames_and_cameras_keep_their_own_gradients():
+    """The dr.wrap pitfalls (zeroed or crossed gradients across frames) must not occur."""
+    v, f, c = sphere(1, 0.3)
+    cams = [default_camera(48, 48), default_camera(48, 48).orbit(90)]
+    renderer = Renderer(f, c, RenderConfig(spp=4, sppc=8, sppp=8))
+    w = smooth_weights(48, 48)
+    w = torch.stack([w, -w.flip(1)])[:, None]  # per-frame weights [T, 1, H, W]: gradients differ by frame
+    shifted = v + np.array([0.15, 0.05, 0.0], np.float32)
+    frames = torch.tensor(np.stack([v, shifted]), requires_grad=True)
+    batch, single = [], []
+    for _ in range(6):
+        frames.grad = None
+        out = renderer.render(frames, cams)
+        (out.alpha * w).sum().backward()
+        batch.append(frames.grad.sum(1).numpy())  # [T, 3]
+        per = []
+        for t, frame in enumerate((v, shifted)):
+            x = torch.tensor(frame, requires_grad=True)
+            (renderer.render(x, cams).alpha[0] * w[t]).sum().backward()
+            per.append(x.grad.sum(0).numpy())
+        single.append(np.stack(per))
+    a, b = np.mean(batch, 0), np.mean(single, 0)
+    assert np.abs(b[0] - b[1]).max() > 0.2 * np.abs(b).max(), "test needs frames with different gradients"
+    assert np.abs(a - b).max() <= 0.08 * np.abs(b).max(), (a, b)
+    # A loss on frame 1 only gives frame 0 no gradient at all.
+    frames.grad = None
+    (renderer.render(frames, cams).alpha[1] * w[1]).sum().backward()
+    assert torch.all(frames.grad[0] == 0) and torch.any(frames.grad[1] != 0)
+
+
+# --- forward values ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("center", [(0.0, 0.0, 0.0), (0.35, -0.2, 0.1)])
+def test_sphere_silhouette_area_matches_analytic_projection(center):
+    radius = 0.3
+    v, f, c = sphere(5, radius, center)  # 10k vertices: the inscribed polygon loses < 0.1% of the area
+    cam = default_camera(256, 256)
+    renderer = Renderer(f, c, RenderConfig(spp=16))
+    _, alpha = renderer.render_numpy(v, cam)
+    measured = float(alpha.sum())
+    expected = sphere_silhouette_area(radius, cam, center)
+    assert abs(measured - expected) / expected < 0.02, (measured, expected)
+
+
+def test_vertex_colours_land_where_expected():
+    """Red quad at +X appears right, green at +Y at the top, blue at -X left; camera.project agrees."""
+    quads, colors, faces = [], [], []
+    for k, (cx, cy, color) in enumerate([(0.3, 0.0, (1, 0, 0)), (0.0, 0.3, (0, 1, 0)), (-0.3, 0.0, (0, 0, 1))]):
+        s = 0.08
+        quads += [[cx - s, cy - s, 0], [cx + s, cy - s, 0], [cx + s, cy + s, 0], [cx - s, cy + s, 0]]
+        colors += [color] * 4
+        faces += [[4 * k, 4 * k + 1, 4 * k + 2], [4 * k, 4 * k + 2, 4 * k + 3]]
+    v = np.asarray(quads, np.float32)
+    cam = default_camera(96, 96)
+    renderer = Renderer(np.asarray(faces), np.asarray(colors, np.float32), RenderConfig(spp=4))
+    rgb, alpha = renderer.render_numpy(v, cam)
+    image = rgb[0, 0]
+    for k, channel in enumerate((0, 1, 2)):
+        centre = torch.tensor(v[4 * k:4 * k + 4].mean(0))
+        (u, row), _ = cam.project(centre)
+        px = image[int(row), int(u)]
+        expected = np.zeros(3)
+        expected[channel] = 1
+        np.testing.assert_allclose(px, expected, atol=1e-3)
+    assert image[:, :40, 0].sum() == 0 and image[:, 56:, 2].sum() == 0  # red never left, blue never right
+    assert image[:40, :, 1].sum() > 0 and image[56:, :, 1].sum() == 0    # green at the top only
+    assert alpha[0, 0].max() == pytest.approx(1.0) and alpha[0, 0, 0, 0] == 0
+
+
+def test_gradient_descent_recovers_a_small_translation():
+    v, f, c = sphere(2, 0.3)
+    cam = default_camera(64, 64)
+    renderer = Renderer(f, c, RenderConfig(spp=4, sppc=2, sppp=2, seed=3))
+    true = torch.tensor([0.04, -0.03, 0.0])
+    _, target = renderer.render_numpy(v + true.numpy(), cam, spp=64)
+    target = torch.from_numpy(target)
+    base = torch.tensor(v)
+    offset = torch.zeros(3, requires_grad=True)
+    opt = torch.optim.Adam([offset], lr=0.004)
+    for _ in range(60):
+        opt.zero_grad()
+        out = renderer.render(base + offset, cam)
+        ((out.alpha - target) ** 2).mean().backward()
+        opt.step()
+    error = (offset.detach() - true)[:2].abs().max().item()
+    assert error < 0.008, (offset, true)
+
+
+# --- bad input -----------------------------------------------------------------------------------
+
+def test_bad_inputs_raise_typed_errors():
+    v, f, c = sphere(1, 0.3)
+    renderer = Renderer(f, c, RenderConfig(spp=1))
+    cam = default_camera(32, 32)
+    bad = v.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        renderer.render_numpy(bad, cam)
+    with pytest.raises(InputError, match="shape"):
+        renderer.render_numpy(v[:-1], cam)
+    with pytest.raises(CameraError, match="resolution"):
+        renderer.render_numpy(v, [cam, default_camera(64, 64)])
+    with pytest.raises(MeshError, match="out of range"):
+        Renderer(np.array([[0, 1, 99]]), c[:3])
+    with pytest.raises(MeshError, match="no faces"):
+        Renderer(np.zeros((0, 3), int), c)
+    with pytest.raises(InputError, match="spp"):
+        RenderConfig(spp=0)
