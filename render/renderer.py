@@ -19,7 +19,7 @@ Mitsuba parameter names (``vertex_positions``, ``vertex_color``, ``to_world``) l
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -76,7 +76,10 @@ class _State:
     scene: object
     params: object
     size: tuple[int, int]
-    extra: dict = field(default_factory=dict)
+    positions: np.ndarray | None = None
+    """The vertex positions currently in the scene (a geometry update rebuilds the BVH: skip repeats)."""
+    grad_handle: object = None
+    """The grad-enabled Dr.Jit array behind ``positions``, when there is one."""
 
 
 class Renderer:
@@ -152,11 +155,16 @@ class Renderer:
         state.params.update()
 
     def _set_positions(self, state: _State, positions, grad: bool = False):
-        value = self.mi.Float(np.ascontiguousarray(positions, np.float32).ravel())
+        positions = np.ascontiguousarray(positions, np.float32)
+        if (state.positions is not None and (state.grad_handle is not None or not grad)
+                and np.array_equal(state.positions, positions)):
+            return state.grad_handle
+        value = self.mi.Float(positions.ravel())
         if grad:
             self.dr.enable_grad(value)
         state.params[_POSITIONS] = value
         state.params.update()
+        state.positions, state.grad_handle = positions.copy(), (value if grad else None)
         return value
 
     def _set_colors(self, state: _State, white: bool) -> None:
@@ -175,7 +183,8 @@ class Renderer:
             raise InputError("vertices contain NaN or infinite values")
 
     def render_numpy(self, vertices: np.ndarray, cameras: Camera | Sequence[Camera],
-                     spp: int | None = None, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     spp: int | None = None, seed: int | None = None,
+                     _keep_last_for_backward: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Forward-only fast path (data generation). Shape: vertices [T, V, 3] or [V, 3] ->
         (rgb [T, C, H, W, 3], alpha [T, C, H, W]) float32 numpy arrays. A fixed ``seed`` gives the
         same sample pattern on every call (finite differences need that)."""
@@ -188,10 +197,12 @@ class Renderer:
         w, h = state.size
         out = np.empty((len(vertices), len(cameras), h, w, 4), np.float32)
         seed = self._next_seed() if seed is None else int(seed)
-        with self.dr.suspend_grad():
-            self._set_colors(state, white=False)
-            for t, frame in enumerate(vertices):
-                self._set_positions(state, frame)
+        self._set_colors(state, white=False)
+        for t, frame in enumerate(vertices):
+            # The backward replays frames last to first; leaving the last frame in the scene with
+            # gradients enabled saves it one geometry update.
+            self._set_positions(state, frame, grad=_keep_last_for_backward and t == len(vertices) - 1)
+            with self.dr.suspend_grad():
                 for c, camera in enumerate(cameras):
                     self._set_camera(state, camera)
                     image = self.mi.render(state.scene, integrator=self._forward_integrator,
@@ -223,7 +234,7 @@ class Renderer:
             passes.append((False, self._rgb_integrator, grad_rgb))
         if grad_alpha is not None:
             passes.append((True, self._silhouette_integrator, grad_alpha))
-        for t in range(len(vertices)):
+        for t in reversed(range(len(vertices))):
             active = [(white, integ, g) for white, integ, g in passes if np.any(g[t])]
             if not active:
                 continue
@@ -244,9 +255,8 @@ class Renderer:
                                                sensor=0, seed=seed + t * 131 + c, spp=0)
             grad[t] = np.asarray(self.dr.grad(x)).reshape(-1, 3)
             self.dr.disable_grad(x)
+            state.grad_handle = None
         self._set_colors(state, white=False)
-        with self.dr.suspend_grad():
-            self._set_positions(state, vertices[-1])
         return grad
 
 
@@ -257,7 +267,7 @@ class MeshRenderFunction(torch.autograd.Function):
     def forward(ctx, vertices: torch.Tensor, renderer: Renderer, cameras: tuple):
         ctx.set_materialize_grads(False)
         v = vertices.detach().cpu().numpy().astype(np.float32)
-        rgb, alpha = renderer.render_numpy(v, cameras)
+        rgb, alpha = renderer.render_numpy(v, cameras, _keep_last_for_backward=True)
         ctx.renderer, ctx.cameras = renderer, cameras
         ctx.save_for_backward(vertices)
         return (torch.from_numpy(rgb).to(vertices.device, vertices.dtype),

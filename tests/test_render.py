@@ -233,3 +233,38 @@ def test_bad_inputs_raise_typed_errors():
         Renderer(np.zeros((0, 3), int), c)
     with pytest.raises(InputError, match="spp"):
         RenderConfig(spp=0)
+
+
+@pytest.mark.slow
+def test_every_vertex_gradient_of_a_tiny_mesh_matches_finite_differences_at_128px():
+    """All 6 x 3 vertex gradients of an octahedron, RGB and silhouette together (make test-all)."""
+    v = np.array([[0.3, 0, 0], [-0.3, 0, 0], [0, 0.3, 0], [0, -0.3, 0], [0, 0, 0.3], [0, 0, -0.3]], np.float32)
+    v = v @ np.array([[0.9, 0.3, 0.3], [-0.3, 0.95, 0.0], [-0.3, -0.1, 0.95]], np.float32)  # no symmetry
+    f = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    c = np.random.default_rng(0).random((6, 3)).astype(np.float32)
+    cam = default_camera(128, 128)
+    renderer = Renderer(f, c, RenderConfig(spp=4, sppc=32, sppp=32, seed=2))
+    w_rgb, w_alpha = smooth_weights(128, 128, 3, seed=4), smooth_weights(128, 128, seed=5)
+    x = torch.tensor(v, requires_grad=True)
+    grads = []
+    for _ in range(8):
+        out = renderer.render(x, cam)
+        x.grad = None
+        ((out.rgb[0, 0] * w_rgb).sum() + (out.alpha[0, 0] * w_alpha).sum()).backward()
+        grads.append(x.grad.numpy().copy())
+    ad = np.mean(grads, axis=0)
+
+    def loss_at(vertices):
+        rgb, alpha = renderer.render_numpy(vertices, cam, spp=4096, seed=11)
+        return float((torch.from_numpy(rgb[0, 0]) * w_rgb).sum() + (torch.from_numpy(alpha[0, 0]) * w_alpha).sum())
+
+    eps = 2e-3
+    fd = np.zeros_like(v)
+    for i in range(len(v)):
+        for axis in range(3):
+            d = np.zeros_like(v)
+            d[i, axis] = eps
+            fd[i, axis] = (loss_at(v + d) - loss_at(v - d)) / (2 * eps)
+    scale = np.abs(fd).max()
+    assert np.abs(ad - fd).max() <= 0.05 * scale, (ad, fd)
+    assert np.abs(ad - fd).mean() <= 0.015 * scale, (ad, fd)
