@@ -211,12 +211,12 @@ class Renderer:
         return np.clip(out[..., :3], 0.0, None), np.clip(out[..., 3], 0.0, 1.0)
 
     def render(self, vertices: torch.Tensor, cameras: Camera | Sequence[Camera]) -> RenderOutput:
-        """Differentiable render. Shape: vertices [T, V, 3] (or [V, 3]) -> rgb [T, C, H, W, 3], alpha [T, C, H, W].
+        """Differentiable render. Shape: vertices [T, V, 3] (or [V, 3], as T = 1) -> rgb [T, C, H, W, 3],
+        alpha [T, C, H, W].
 
         Gradients reach ``vertices`` from both outputs. All cameras must share a resolution.
         """
-        squeeze = vertices.ndim == 2
-        if squeeze:
+        if vertices.ndim == 2:
             vertices = vertices[None]
         cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
         rgb, alpha = MeshRenderFunction.apply(vertices, self, tuple(cameras))
@@ -267,7 +267,7 @@ class MeshRenderFunction(torch.autograd.Function):
     def forward(ctx, vertices: torch.Tensor, renderer: Renderer, cameras: tuple):
         ctx.set_materialize_grads(False)
         v = vertices.detach().cpu().numpy().astype(np.float32)
-        rgb, alpha = renderer.render_numpy(v, cameras, _keep_last_for_backward=True)
+        rgb, alpha = renderer.render_numpy(v, cameras, _keep_last_for_backward=ctx.needs_input_grad[0])
         ctx.renderer, ctx.cameras = renderer, cameras
         ctx.save_for_backward(vertices)
         return (torch.from_numpy(rgb).to(vertices.device, vertices.dtype),
