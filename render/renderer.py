@@ -208,6 +208,9 @@ class Renderer:
                     image = self.mi.render(state.scene, integrator=self._forward_integrator,
                                            spp=int(spp or self.config.spp), seed=seed + t * 131 + c)
                     out[t, c] = np.asarray(image)
+        # Zero-area triangles (marching-cubes slivers, collapsed faces during optimisation) give NaN
+        # shading frames inside Mitsuba; such samples carry no coverage, so they count as background.
+        out = np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
         return np.clip(out[..., :3], 0.0, None), np.clip(out[..., 3], 0.0, 1.0)
 
     def render(self, vertices: torch.Tensor, cameras: Camera | Sequence[Camera]) -> RenderOutput:
@@ -253,7 +256,7 @@ class Renderer:
                         g_in[..., :3] = g[t, c]
                     integrator.render_backward(state.scene, state.params, self.mi.TensorXf(g_in),
                                                sensor=0, seed=seed + t * 131 + c, spp=0)
-            grad[t] = np.asarray(self.dr.grad(x)).reshape(-1, 3)
+            grad[t] = np.nan_to_num(np.asarray(self.dr.grad(x)).reshape(-1, 3), nan=0.0, posinf=0.0, neginf=0.0)
             self.dr.disable_grad(x)
             state.grad_handle = None
         self._set_colors(state, white=False)

@@ -1,0 +1,237 @@
+"""Rendered clips, training samples and the loaders that feed training.
+
+A clip is a procedural asset rendered from the input (front) view and the three other orthogonal views,
+on black, with masks. Training samples follow Motion 3-to-4: surface points at fixed barycentric
+coordinates per face, tracked across all frames, with normals and colours, in windows of 12 frames with
+a random start and a temporal stride of 1, 2 or 4.
+
+Clips are cached on disk as plain ``.npy`` files (memory-mapped on read: a window touches only its own
+frames), so training never holds the data set in memory; :class:`StreamingClips` generates clips on the
+fly instead when no cache is wanted.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+
+from render.camera import default_camera, orthogonal_views
+from render.io.atomic import atomic_dir
+from render.io.mesh import vertex_normals
+
+from .procedural import (CREATURE_FAMILIES, CREATURE_MOTIONS, HELD_OUT_MOTIONS, HELD_OUT_SHAPES,
+                         ORGANIC_FAMILIES, ORGANIC_MOTIONS, STICKING_FAMILIES, TEXTURES, AssetConfig,
+                         ProceduralAsset, generate)
+
+
+@dataclass(frozen=True)
+class ClipConfig:
+    size: int = 256
+    """Rendered width and height in pixels."""
+    views: int = 4
+    """1: the input view only; 4: input plus the three other orthogonal views."""
+    spp: int = 4
+    """Samples per pixel."""
+
+
+@dataclass
+class Clip:
+    """Shape: frames [T, C, H, W, 3] uint8, masks [T, C, H, W] uint8 (0..255), view 0 = input view."""
+
+    asset: ProceduralAsset
+    frames: np.ndarray
+    masks: np.ndarray
+
+
+def render_clip(asset: ProceduralAsset, config: ClipConfig = ClipConfig()) -> Clip:
+    """Render every frame of ``asset`` from the camera family of DESIGN.md (forward-only fast path)."""
+    from render.renderer import RenderConfig, Renderer
+
+    seq = asset.sequence
+    cameras = orthogonal_views(default_camera(config.size, config.size))[: config.views]
+    renderer = Renderer(seq.faces, seq.colors, RenderConfig(spp=config.spp, seed=asset.config.seed))
+    frames = np.empty((seq.num_frames, len(cameras), config.size, config.size, 3), np.uint8)
+    masks = np.empty((seq.num_frames, len(cameras), config.size, config.size), np.uint8)
+    for t in range(seq.num_frames):
+        rgb, alpha = renderer.render_numpy(seq.vertices[t], cameras)
+        frames[t] = (np.clip(rgb[0], 0, 1) * 255 + 0.5).astype(np.uint8)
+        masks[t] = (np.clip(alpha[0], 0, 1) * 255 + 0.5).astype(np.uint8)
+    return Clip(asset, frames, masks)
+
+
+# --- surface samples -----------------------------------------------------------------------------
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
+    """Area-weighted surface samples: (face ids [N], barycentric coordinates [N, 3])."""
+    tri = vertices[faces].astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    prob = area / total if total > 0 else np.full(len(faces), 1.0 / len(faces))
+    face_ids = rng.choice(len(faces), size=count, p=prob)
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return face_ids, bary
+
+
+def interpolate(values: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation of per-vertex values. Shape: values [..., V, C] -> [..., N, C]."""
+    corners = faces[face_ids]  # [N, 3]
+    return np.einsum("...nkc,nk->...nc", values[..., corners, :], bary)
+
+
+@dataclass
+class TrainingSample:
+    """One training window. Shape: video [L, 3, H, W] float in [0, 1] (input view), masks [L, H, W],
+    points [L, N, 3] (tracked surface points), normals [N, 3] and colors [N, 3] at the window's first
+    frame, frame_ids [L] (indices into the clip)."""
+
+    video: torch.Tensor
+    masks: torch.Tensor
+    points: torch.Tensor
+    normals: torch.Tensor
+    colors: torch.Tensor
+    frame_ids: torch.Tensor
+
+
+def window_indices(num_frames: int, length: int, strides: Sequence[int], rng: np.random.Generator) -> np.ndarray:
+    """A random window of ``length`` frames with a stride drawn from ``strides`` (longest that fits)."""
+    usable = [s for s in strides if (length - 1) * s < num_frames] or [1]
+    stride = int(rng.choice(usable))
+    span = min((length - 1) * stride + 1, num_frames)
+    start = int(rng.integers(0, num_frames - span + 1))
+    ids = start + stride * np.arange(length)
+    return np.minimum(ids, num_frames - 1)  # clips shorter than a window repeat their last frame
+
+
+def make_sample(frames: np.ndarray, masks: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                colors: np.ndarray, points: int, length: int, strides: Sequence[int],
+                rng: np.random.Generator) -> TrainingSample:
+    ids = window_indices(len(vertices), length, strides, rng)
+    window = np.asarray(vertices[ids], np.float32)
+    face_ids, bary = sample_surface(window[0], faces, points, rng)
+    tracked = interpolate(window, faces, face_ids, bary)
+    normals = interpolate(vertex_normals(window[0], faces)[None], faces, face_ids, bary)[0]
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-8)
+    point_colors = interpolate(np.asarray(colors)[None], faces, face_ids, bary)[0]
+    video = torch.from_numpy(np.ascontiguousarray(frames[ids, 0])).permute(0, 3, 1, 2).float() / 255
+    return TrainingSample(video, torch.from_numpy(np.ascontiguousarray(masks[ids, 0])).float() / 255,
+                          torch.from_numpy(tracked.astype(np.float32)), torch.from_numpy(normals.astype(np.float32)),
+                          torch.from_numpy(point_colors.astype(np.float32)), torch.from_numpy(ids))
+
+
+# --- the training split --------------------------------------------------------------------------
+
+TRAIN_SHAPES = tuple(f for f in CREATURE_FAMILIES + ORGANIC_FAMILIES if f not in HELD_OUT_SHAPES)
+TRAIN_CREATURE_MOTIONS = tuple(m for m in CREATURE_MOTIONS if m not in HELD_OUT_MOTIONS)
+TRAIN_ORGANIC_MOTIONS = tuple(m for m in ORGANIC_MOTIONS if m not in HELD_OUT_MOTIONS)
+TRAIN_SEED_OFFSET = 1_000_000
+"""Training seeds start here; benchmark seeds lie below it, so the two never share an asset."""
+
+
+def training_config(index: int, frames: tuple[int, int] = (24, 96)) -> AssetConfig:
+    """The ``index``-th training asset: training shape and motion families only, sticking cases included."""
+    rng = np.random.default_rng(TRAIN_SEED_OFFSET + index)
+    family = str(rng.choice(TRAIN_SHAPES + STICKING_FAMILIES, p=None))
+    motions = TRAIN_ORGANIC_MOTIONS if family in ORGANIC_FAMILIES else TRAIN_CREATURE_MOTIONS
+    return AssetConfig(seed=TRAIN_SEED_OFFSET + index, family=family, motion=str(rng.choice(motions)),
+                       frames=int(rng.integers(frames[0], frames[1] + 1)), resolution=int(rng.integers(40, 100)),
+                       texture=str(rng.choice(TEXTURES)), amplitude=float(rng.uniform(0.6, 1.3)),
+                       yaw_deg=float(rng.uniform(0, 360)))
+
+
+# --- cache and loaders ---------------------------------------------------------------------------
+
+_ARRAYS = ("frames", "masks", "vertices", "faces", "colors", "parts", "stuck")
+
+
+class ClipCache:
+    """Clips on disk under ``root/<asset name>/``, rendered on first request (atomically)."""
+
+    def __init__(self, root: str | Path, clip_config: ClipConfig = ClipConfig()):
+        self.root = Path(root)
+        self.clip_config = clip_config
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, config: AssetConfig) -> Path:
+        c = self.clip_config
+        return self.root / f"{config.family}-{config.motion}-{config.seed}-{config.frames}f-{c.size}px-{c.views}v"
+
+    def get(self, config: AssetConfig) -> Path:
+        path = self.path(config)
+        if (path / "meta.json").is_file():
+            return path
+        clip = render_clip(generate(config), self.clip_config)
+        seq = clip.asset.sequence
+        arrays = {"frames": clip.frames, "masks": clip.masks, "vertices": seq.vertices, "faces": seq.faces,
+                  "colors": seq.colors, "parts": clip.asset.parts, "stuck": clip.asset.stuck}
+        with atomic_dir(path, overwrite=True) as tmp:
+            for name, value in arrays.items():
+                np.save(tmp / f"{name}.npy", value)
+            meta = {"asset": asdict(config), "clip": asdict(self.clip_config), "fps": seq.fps,
+                    "part_names": clip.asset.part_names}
+            (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+        return path
+
+    @staticmethod
+    def load(path: str | Path) -> dict:
+        """Arrays of a cached clip, memory-mapped (nothing is read until indexed)."""
+        path = Path(path)
+        out = {name: np.load(path / f"{name}.npy", mmap_mode="r") for name in _ARRAYS}
+        out["meta"] = json.loads((path / "meta.json").read_text())
+        return out
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Random training windows from cached clips; item ``i`` of epoch ``e`` is reproducible."""
+
+    def __init__(self, clip_paths: Sequence[str | Path], points: int = 2048, length: int = 12,
+                 strides: Sequence[int] = (1, 2, 4), samples_per_clip: int = 1, seed: int = 0):
+        self.clip_paths = [Path(p) for p in clip_paths]
+        self.points, self.length, self.strides = points, length, tuple(strides)
+        self.samples_per_clip, self.seed, self.epoch = samples_per_clip, seed, 0
+
+    def __len__(self) -> int:
+        return len(self.clip_paths) * self.samples_per_clip
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __getitem__(self, index: int) -> TrainingSample:
+        clip = ClipCache.load(self.clip_paths[index % len(self.clip_paths)])
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        return make_sample(clip["frames"], clip["masks"], clip["vertices"], np.asarray(clip["faces"]),
+                           clip["colors"], self.points, self.length, self.strides, rng)
+
+
+class StreamingClips(torch.utils.data.IterableDataset):
+    """Endless training windows from freshly generated clips (no disk); workers take disjoint indices."""
+
+    def __init__(self, start: int = 0, points: int = 2048, length: int = 12, strides: Sequence[int] = (1, 2, 4),
+                 clip_config: ClipConfig = ClipConfig(views=1), frames: tuple[int, int] = (24, 96)):
+        self.start, self.points, self.length, self.strides = start, points, length, tuple(strides)
+        self.clip_config, self.frames = clip_config, frames
+
+    def __iter__(self) -> Iterator[TrainingSample]:
+        info = torch.utils.data.get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info else (0, 1)
+        index = self.start + worker
+        while True:
+            config = training_config(index, self.frames)
+            clip = render_clip(generate(config), self.clip_config)
+            seq = clip.asset.sequence
+            rng = np.random.default_rng(config.seed)
+            yield make_sample(clip.frames, clip.masks, seq.vertices, seq.faces, seq.colors, self.points,
+                              self.length, self.strides, rng)
+            index += workers
+
+
+def collate(samples: Sequence[TrainingSample]) -> TrainingSample:
+    """Stack samples into a batch (every field gains a leading batch dimension)."""
+    fields = TrainingSample.__dataclass_fields__
+    return TrainingSample(**{name: torch.stack([getattr(s, name) for s in samples]) for name in fields})

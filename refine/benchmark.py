@@ -1,0 +1,265 @@
+"""The benchmark every quality claim is measured on.
+
+A fixed, seeded evaluation set, disjoint from training (seeds below ``TRAIN_SEED_OFFSET``; held-out shape
+families ``hexapod``/``torus`` and motion families ``gallop``/``ripple`` never appear in training): the
+held-out shapes, the held-out motions, the sticking subset, short (<= 32 frames) and long (> 128 frames)
+sequences, plus every clip of the real assets in ../shared/assets (Fox: Survey, Walk, Run; Parrot),
+rendered by the project. Input = the front view; the reference mesh is the ground truth's frame 0.
+
+Metrics (feedforward.metrics) per asset and method, aggregated per subset: trajectory L2 and Rec MSE;
+CD and F-score (Motion 3-to-4 protocol); silhouette IoU, PSNR and perceptual distance on the three views
+the input never saw. Methods: ``static`` (frame 0 repeated); later stages register theirs in ``METHODS``.
+
+    mesh4d-benchmark --out out/benchmark            # prints the markdown table, writes JSON and a plot
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from feedforward import metrics
+from feedforward.data.clips import TRAIN_SEED_OFFSET, ClipConfig, render_clip
+from feedforward.data.procedural import AssetConfig, generate
+from render.camera import default_camera, orthogonal_views
+from render.console import make_console, progress, run_cli
+from render.errors import InputError
+from render.io.atomic import atomic_dir
+from render.io.mesh import MeshSequence, Normalization
+
+REAL_CLIPS = (("Fox.glb", "Survey"), ("Fox.glb", "Walk"), ("Fox.glb", "Run"), ("Parrot.glb", None))
+DEFAULT_ASSETS_DIR = Path(__file__).resolve().parents[2] / "shared" / "assets"
+
+
+@dataclass
+class BenchmarkCase:
+    """One evaluation asset. ``gt`` is normalised by its frame 0 ([-0.5, 0.5] cube); ``video``/``masks`` are
+    the input (front) view [T, H, W, 3] / [T, H, W] in [0, 1]; ``stuck`` [V] marks stuck parts."""
+
+    name: str
+    subsets: list[str]
+    gt: MeshSequence
+    video: np.ndarray
+    masks: np.ndarray
+    stuck: np.ndarray
+    source: str = "procedural"
+    config: dict = field(default_factory=dict)
+
+
+def evaluation_configs(long_frames: int = 160, short_frames: int = 32) -> list[tuple[AssetConfig, list[str]]]:
+    """The procedural part of the evaluation set: (config, subsets)."""
+    assert long_frames > 128 and short_frames <= 32
+    S, L = short_frames, long_frames
+    items = [
+        (AssetConfig(11, "hexapod", "walk", S, yaw_deg=30), ["held_out_shape", "short"]),
+        (AssetConfig(12, "hexapod", "random", L, yaw_deg=60), ["held_out_shape", "long"]),
+        (AssetConfig(13, "torus", "bend", S, resolution=96), ["held_out_shape", "short"]),
+        (AssetConfig(14, "torus", "wave", S, texture="checker"), ["held_out_shape", "short"]),
+        (AssetConfig(21, "quadruped", "gallop", S, yaw_deg=90, texture="stripes"), ["held_out_motion", "short"]),
+        (AssetConfig(22, "winged", "gallop", L, yaw_deg=20), ["held_out_motion", "long"]),
+        (AssetConfig(23, "blob", "ripple", S, texture="noise"), ["held_out_motion", "short"]),
+        (AssetConfig(24, "ellipsoid", "ripple", S), ["held_out_motion", "short"]),
+        (AssetConfig(31, "legs_together", "walk", S, yaw_deg=90), ["sticking", "short"]),
+        (AssetConfig(32, "arms_against_torso", "swing", S), ["sticking", "short"]),
+        (AssetConfig(33, "folded_wings", "flap", S), ["sticking", "short"]),
+    ]
+    for config, _ in items:
+        assert config.seed < TRAIN_SEED_OFFSET
+    return items
+
+
+def procedural_case(config: AssetConfig, subsets: list[str], size: int) -> BenchmarkCase:
+    asset = generate(config)
+    clip = render_clip(asset, ClipConfig(size=size, views=1))
+    return BenchmarkCase(asset.sequence.name, subsets, asset.sequence, clip.frames[:, 0] / 255.0,
+                         clip.masks[:, 0] / 255.0, asset.stuck, "procedural", asdict(config))
+
+
+def real_case(path: Path, clip: str | None, size: int, fps: float = 30.0) -> BenchmarkCase:
+    from render.io.gltf import load_animation
+    from render.renderer import RenderConfig, Renderer
+
+    seq = load_animation(path, clip, fps)
+    norm = Normalization.fit(seq.vertices[0])
+    gt = MeshSequence(norm.apply(seq.vertices), seq.faces, seq.fps, seq.colors, name=f"{path.stem}-{seq.name}")
+    renderer = Renderer(gt.faces, gt.colors, RenderConfig(spp=4))
+    rgb, alpha = renderer.render_numpy(gt.vertices, default_camera(size, size))
+    return BenchmarkCase(gt.name, ["real", "short" if gt.num_frames <= 32 else ("long" if gt.num_frames > 128 else "medium")],
+                         gt, rgb[:, 0], alpha[:, 0], np.zeros(gt.vertices.shape[1], bool), "real",
+                         {"file": path.name, "clip": seq.name, "fps": fps})
+
+
+def static_method(case: BenchmarkCase) -> np.ndarray:
+    """The static-mesh baseline: the reference (frame 0) repeated for every frame."""
+    return np.repeat(case.gt.vertices[:1], case.gt.num_frames, axis=0)
+
+
+METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {"static": static_method}
+"""Method name -> function from a case to predicted vertices [T, V, 3] in the case's normalised space."""
+
+
+def evaluate(case: BenchmarkCase, pred: np.ndarray, size: int, samples: int, seed: int = 0) -> dict:
+    """All metrics of one prediction against one case."""
+    from render.renderer import RenderConfig, Renderer
+
+    gt = case.gt.vertices
+    if pred.shape != gt.shape:
+        raise InputError(f"{case.name}: prediction has shape {pred.shape}, expected {gt.shape}")
+    result = metrics.trajectory_errors(pred, gt)
+    if case.stuck.any():
+        result.update({f"stuck_{k}": v for k, v in metrics.trajectory_errors(pred[:, case.stuck], gt[:, case.stuck]).items()})
+    chamfer = metrics.sequence_chamfer(pred, case.gt.faces, gt, case.gt.faces, samples=samples, seed=seed)
+    result["cd"], result["fscore"] = float(chamfer["cd"].mean()), float(chamfer["fscore"].mean())
+    unseen = orthogonal_views(default_camera(size, size))[1:]
+    renderer = Renderer(case.gt.faces, case.gt.colors, RenderConfig(spp=4, seed=seed))
+    ious, psnrs, percs = [], [], []
+    for t in range(len(gt)):
+        p_rgb, p_a = renderer.render_numpy(pred[t], unseen, seed=seed + t)
+        g_rgb, g_a = renderer.render_numpy(gt[t], unseen, seed=seed + t)
+        for c in range(len(unseen)):
+            ious.append(metrics.silhouette_iou(p_a[0, c], g_a[0, c]))
+            psnrs.append(metrics.psnr(p_rgb[0, c], g_rgb[0, c]))
+        percs.append(metrics.perceptual(p_rgb[0], g_rgb[0]))
+    result.update(iou_unseen=float(np.mean(ious)), psnr_unseen=float(np.mean(psnrs)),
+                  perceptual_unseen=float(np.mean(percs)))
+    return result
+
+
+COLUMNS = (("traj_l2", "traj L2"), ("rec_mse", "Rec MSE"), ("cd", "CD"), ("fscore", "F-score"),
+           ("iou_unseen", "IoU (unseen)"), ("psnr_unseen", "PSNR (unseen)"), ("perceptual_unseen", "perceptual (unseen)"))
+
+
+def markdown_table(rows: list[dict]) -> str:
+    header = "| asset | subsets | frames | vertices | method | " + " | ".join(c[1] for c in COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (5 + len(COLUMNS))]
+    for r in rows:
+        values = " | ".join(_fmt(r["metrics"][k]) for k, _ in COLUMNS)
+        lines.append(f"| {r['asset']} | {', '.join(r['subsets'])} | {r['frames']} | {r['vertices']:,} | {r['method']} | {values} |")
+    lines += ["", "| aggregate | method | assets | " + " | ".join(c[1] for c in COLUMNS) + " |",
+              "|" + "---|" * (3 + len(COLUMNS))]
+    for name, method, count, means in aggregates(rows):
+        lines.append(f"| {name} | {method} | {count} | " + " | ".join(_fmt(means[k]) for k, _ in COLUMNS) + " |")
+    return "\n".join(lines)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.4f}" if abs(x) < 10 else f"{x:.2f}"
+
+
+def aggregates(rows: list[dict]):
+    groups = {"all procedural": lambda r: r["source"] == "procedural",
+              "held-out (shape + motion)": lambda r: bool({"held_out_shape", "held_out_motion"} & set(r["subsets"])),
+              "sticking": lambda r: "sticking" in r["subsets"], "short (<= 32)": lambda r: "short" in r["subsets"],
+              "long (> 128)": lambda r: "long" in r["subsets"], "real assets": lambda r: r["source"] == "real"}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        for name, keep in groups.items():
+            chosen = [r for r in rows if r["method"] == method and keep(r)]
+            if chosen:
+                yield name, method, len(chosen), {k: float(np.mean([r["metrics"][k] for r in chosen])) for k, _ in COLUMNS}
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    assets = list(dict.fromkeys(r["asset"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, key, label in ((axes[0], "cd", "Chamfer distance (lower is better)"),
+                           (axes[1], "iou_unseen", "silhouette IoU on unseen views (higher is better)")):
+        width = 0.8 / len(methods)
+        for m, method in enumerate(methods):
+            values = [next(r["metrics"][key] for r in rows if r["asset"] == a and r["method"] == method) for a in assets]
+            ax.bar(np.arange(len(assets)) + m * width, values, width, label=method)
+        ax.set_xticks(np.arange(len(assets)) + 0.4 - width / 2, assets, rotation=70, ha="right", fontsize=7)
+        ax.set_title(label, fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def cases(size: int, assets_dir: Path | None, quick: bool = False) -> list[tuple[str, Callable[[], BenchmarkCase]]]:
+    """Lazy case builders (name, builder): building one renders it."""
+    out = []
+    configs = evaluation_configs(long_frames=130 if quick else 160, short_frames=6 if quick else 32)
+    if quick:
+        configs = [(AssetConfig(c.seed, c.family, c.motion, 6 if "short" in s else 130, resolution=32), s)
+                   for c, s in configs[:1] + configs[8:9]]
+    for config, subsets in configs:
+        out.append((f"{config.family}-{config.motion}-{config.seed}",
+                    lambda c=config, s=subsets: procedural_case(c, s, size)))
+    if assets_dir is not None and not quick:
+        for file, clip in REAL_CLIPS:
+            if (assets_dir / file).is_file():
+                out.append((f"{file}:{clip}", lambda f=file, c=clip: real_case(assets_dir / f, c, size)))
+    return out
+
+
+def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.CHAMFER_SAMPLES,
+        assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
+        quiet: bool = False) -> list[dict]:
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise InputError(f"unknown method(s) {', '.join(unknown)}; available: {', '.join(METHODS)}")
+    console = make_console(quiet)
+    rows = []
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        builders = cases(size, assets_dir, quick)
+        with progress(console, quiet) as track:
+            for name, build in track(builders, len(builders), "benchmark"):
+                case = build()
+                for method in methods:
+                    t0 = time.perf_counter()
+                    pred = np.asarray(METHODS[method](case), np.float32)
+                    seconds = time.perf_counter() - t0
+                    row = {"asset": case.name, "subsets": case.subsets, "source": case.source,
+                           "frames": case.gt.num_frames, "vertices": int(case.gt.vertices.shape[1]),
+                           "method": method, "method_seconds": seconds, "config": case.config,
+                           "metrics": evaluate(case, pred, size, samples)}
+                    rows.append(row)
+                    (tmp / method).mkdir(exist_ok=True)
+                    (tmp / method / f"{case.name.replace(':', '_')}.json").write_text(json.dumps(row, indent=1))
+        table = markdown_table(rows)
+        (tmp / "table.md").write_text(table + "\n")
+        (tmp / "summary.json").write_text(json.dumps({"rows": rows, "size": size, "samples": samples}, indent=1))
+        plot(rows, tmp / "plot.png")
+    print(table)
+    return rows
+
+
+def main(argv: list[str]) -> int:
+    class Parser(argparse.ArgumentParser):
+        def error(self, message):
+            raise InputError(f"mesh4d-benchmark: {message}")
+
+    parser = Parser(prog="mesh4d-benchmark", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--methods", default="static", help=f"comma-separated, from: {', '.join(METHODS)}")
+    parser.add_argument("--out", default="out/benchmark", help="output folder (JSON per asset and method, plot)")
+    parser.add_argument("--size", type=int, default=256, help="render size of the views")
+    parser.add_argument("--samples", type=int, default=metrics.CHAMFER_SAMPLES, help="surface samples for CD")
+    parser.add_argument("--assets", default=str(DEFAULT_ASSETS_DIR), help="folder of the real assets")
+    parser.add_argument("--quick", action="store_true", help="two tiny cases (for tests)")
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    assets = Path(args.assets)
+    run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
+        assets if assets.is_dir() else None, args.quick, args.overwrite, args.quiet)
+    return 0
+
+
+def entrypoint() -> None:
+    raise SystemExit(run_cli(main))
+
+
+if __name__ == "__main__":
+    entrypoint()

@@ -1,0 +1,57 @@
+"""The benchmark command on its quick set: outputs, static baseline, bad options."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from feedforward import metrics
+from feedforward.data.clips import TRAIN_SEED_OFFSET
+from refine import benchmark as B
+from render.errors import InputError
+
+
+def test_evaluation_set_is_fixed_disjoint_and_covers_every_subset():
+    configs = B.evaluation_configs()
+    assert all(c.seed < TRAIN_SEED_OFFSET for c, _ in configs)
+    subsets = {s for _, ss in configs for s in ss}
+    assert {"held_out_shape", "held_out_motion", "sticking", "short", "long"} <= subsets
+    assert all(c.frames <= 32 for c, s in configs if "short" in s)
+    assert all(c.frames > 128 for c, s in configs if "long" in s)
+    assert configs == B.evaluation_configs()
+
+
+def test_quick_benchmark_writes_table_json_and_plot(tmp_path, capsys):
+    out = tmp_path / "bench"
+    rows = B.run(["static"], out, size=40, samples=2000, assets_dir=None, quick=True, quiet=True)
+    assert len(rows) == 2
+    table = capsys.readouterr().out
+    assert "| static |" in table and "sticking" in table
+    files = sorted(p.name for p in (out / "static").iterdir())
+    assert len(files) == 2 and all(f.endswith(".json") for f in files)
+    row = json.loads((out / "static" / files[0]).read_text())
+    assert {"traj_l2", "rec_mse", "cd", "fscore", "iou_unseen", "psnr_unseen", "perceptual_unseen"} <= set(row["metrics"])
+    assert (out / "plot.png").stat().st_size > 1000 and (out / "table.md").is_file()
+    with pytest.raises(Exception, match="exists"):
+        B.run(["static"], out, quick=True, assets_dir=None, quiet=True)
+
+
+def test_static_baseline_metrics_are_the_motion_itself():
+    case = B.procedural_case(*B.evaluation_configs(short_frames=6)[8], size=32)
+    pred = B.static_method(case)
+    result = B.evaluate(case, pred, size=32, samples=2000)
+    gt = case.gt.vertices
+    expected = np.linalg.norm(gt - gt[:1], axis=-1).mean()
+    assert result["traj_l2"] == pytest.approx(expected, rel=1e-5)
+    assert "stuck_traj_l2" in result and result["stuck_traj_l2"] > 0
+    perfect = B.evaluate(case, gt.copy(), size=32, samples=2000)
+    assert perfect["traj_l2"] == 0 and perfect["iou_unseen"] == 1.0 and perfect["psnr_unseen"] == 100.0
+    assert perfect["cd"] < result["cd"]
+
+
+def test_unknown_method_is_refused(tmp_path):
+    with pytest.raises(InputError, match="unknown method"):
+        B.run(["magic"], tmp_path / "x", quick=True, assets_dir=None, quiet=True)
+    assert metrics.CHAMFER_SAMPLES == 50_000

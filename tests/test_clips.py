@@ -1,0 +1,89 @@
+"""Rendered clips, surface samples, windows and the loaders."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from feedforward.data import clips as C
+from feedforward.data.procedural import HELD_OUT_MOTIONS, HELD_OUT_SHAPES, AssetConfig, generate
+from render.camera import default_camera
+
+
+@pytest.fixture(scope="module")
+def asset():
+    return generate(AssetConfig(9, "biped", "walk", 10, resolution=36))
+
+
+def test_render_clip_views_and_masks(asset):
+    clip = C.render_clip(asset, C.ClipConfig(size=48, views=4))
+    assert clip.frames.shape == (10, 4, 48, 48, 3) and clip.frames.dtype == np.uint8
+    assert clip.masks.shape == (10, 4, 48, 48)
+    assert (clip.frames[clip.masks == 0] == 0).all()  # black background
+    for view in range(4):
+        assert clip.masks[0, view].max() == 255
+    # the input view sees the mesh where the camera projects it
+    uv, _ = default_camera(48, 48).project(torch.tensor(asset.sequence.vertices[0]))
+    centre = uv.mean(0).round().int()
+    assert clip.masks[0, 0, centre[1], centre[0]] > 0
+
+
+def test_surface_samples_track_the_surface(asset):
+    seq = asset.sequence
+    rng = np.random.default_rng(0)
+    face_ids, bary = C.sample_surface(seq.vertices[0], seq.faces, 500, rng)
+    np.testing.assert_allclose(bary.sum(1), 1)
+    assert (bary >= 0).all()
+    tracked = C.interpolate(seq.vertices, seq.faces, face_ids, bary)
+    assert tracked.shape == (10, 500, 3)
+    naive = np.array([[sum(bary[n, k] * seq.vertices[t, seq.faces[face_ids[n], k]] for k in range(3))
+                       for n in range(0, 500, 50)] for t in range(10)])
+    np.testing.assert_allclose(tracked[:, ::50], naive, atol=1e-6)
+
+
+def test_window_indices():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        ids = C.window_indices(100, 12, (1, 2, 4), rng)
+        stride = ids[1] - ids[0]
+        assert len(ids) == 12 and stride in (1, 2, 4) and (np.diff(ids) == stride).all() and ids[-1] < 100
+    assert set(np.diff(C.window_indices(20, 12, (1, 2, 4), rng))) == {1}  # only stride 1 fits
+    short = C.window_indices(5, 12, (1, 2, 4), rng)
+    assert len(short) == 12 and short.max() == 4
+
+
+def test_cache_and_window_dataset(tmp_path, asset):
+    cache = C.ClipCache(tmp_path, C.ClipConfig(size=32, views=4))
+    config = AssetConfig(9, "biped", "walk", 10, resolution=36)
+    path = cache.get(config)
+    mtime = (path / "frames.npy").stat().st_mtime
+    assert cache.get(config) == path and (path / "frames.npy").stat().st_mtime == mtime  # cached
+    data = C.ClipCache.load(path)
+    assert isinstance(data["frames"], np.memmap) and data["frames"].shape == (10, 4, 32, 32, 3)
+    np.testing.assert_array_equal(data["vertices"], asset.sequence.vertices)
+    ds = C.WindowDataset([path], points=256, length=4, samples_per_clip=3)
+    assert len(ds) == 3
+    a, b = ds[1], ds[1]
+    torch.testing.assert_close(a.points, b.points)  # reproducible per (epoch, index)
+    ds.set_epoch(1)
+    assert not torch.equal(ds[1].points, a.points)
+    assert a.video.shape == (4, 3, 32, 32) and a.masks.shape == (4, 32, 32) and a.points.shape == (4, 256, 3)
+    assert a.normals.shape == (256, 3) and torch.allclose(a.normals.norm(dim=1), torch.ones(256), atol=1e-4)
+    batch = C.collate([ds[0], ds[2]])
+    assert batch.points.shape == (2, 4, 256, 3)
+    loader = torch.utils.data.DataLoader(ds, batch_size=3, collate_fn=C.collate)
+    assert next(iter(loader)).video.shape == (3, 4, 3, 32, 32)
+
+
+def test_streaming_clips_yield_training_windows():
+    stream = C.StreamingClips(points=64, length=3, clip_config=C.ClipConfig(size=24, views=1), frames=(4, 6))
+    sample = next(iter(stream))
+    assert sample.video.shape == (3, 3, 24, 24) and sample.points.shape == (3, 64, 3)
+
+
+def test_training_split_excludes_held_out_families():
+    for i in range(200):
+        config = C.training_config(i)
+        assert config.family not in HELD_OUT_SHAPES and config.motion not in HELD_OUT_MOTIONS
+        assert config.seed >= C.TRAIN_SEED_OFFSET
