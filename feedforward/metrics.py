@@ -20,6 +20,8 @@ from scipy.spatial import cKDTree
 
 from render.io.mesh import Normalization
 
+from .surface import interpolate, sample_surface
+
 CHAMFER_SAMPLES = 50_000
 FSCORE_THRESHOLD = 0.02
 
@@ -40,14 +42,8 @@ def trajectory_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
 
 def sample_points(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
     """Area-weighted uniform surface samples. Shape: [V, 3], [F, 3] -> [count, 3]."""
-    tri = np.asarray(vertices, np.float64)[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if area.sum() <= 0:
-        return tri[rng.integers(len(tri), size=count), 0]
-    face = rng.choice(len(faces), size=count, p=area / area.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)
-    return (tri[face, 0] * (1 - s)[:, None] + tri[face, 1] * (s * (1 - r2))[:, None] + tri[face, 2] * (s * r2)[:, None])
+    face_ids, bary = sample_surface(vertices, faces, count, rng)
+    return interpolate(np.asarray(vertices, np.float64), faces, face_ids, bary)
 
 
 def chamfer_fscore(a: np.ndarray, b: np.ndarray, threshold: float = FSCORE_THRESHOLD) -> tuple[float, float]:

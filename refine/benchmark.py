@@ -15,7 +15,6 @@ the input never saw. Methods: ``static`` (frame 0 repeated); later stages regist
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -28,7 +27,7 @@ from feedforward import metrics
 from feedforward.data.clips import TRAIN_SEED_OFFSET, ClipConfig, render_clip
 from feedforward.data.procedural import AssetConfig, generate
 from render.camera import default_camera, orthogonal_views
-from render.console import make_console, progress, run_cli
+from render.console import OneLineParser, make_console, progress, run_cli
 from render.errors import InputError
 from render.io.atomic import atomic_dir
 from render.io.mesh import MeshSequence, Normalization
@@ -237,11 +236,7 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
 
 
 def main(argv: list[str]) -> int:
-    class Parser(argparse.ArgumentParser):
-        def error(self, message):
-            raise InputError(f"mesh4d-benchmark: {message}")
-
-    parser = Parser(prog="mesh4d-benchmark", description=__doc__.split("\n\n")[0])
+    parser = OneLineParser(prog="mesh4d-benchmark", description=__doc__.split("\n\n")[0])
     parser.add_argument("--methods", default="static", help=f"comma-separated, from: {', '.join(METHODS)}")
     parser.add_argument("--out", default="out/benchmark", help="output folder (JSON per asset and method, plot)")
     parser.add_argument("--size", type=int, default=256, help="render size of the views")

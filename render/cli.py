@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera, default_camera, load_cameras, orthogonal_views
-from .console import make_console, progress, run_cli
+from .console import OneLineParser, make_console, progress, run_cli
 from .errors import CameraError, InputError, MeshError
 from .io.atomic import atomic_dir
 from .io.export import load_npz, save_npz, write_morph_glb
@@ -54,13 +54,8 @@ class DemoConfig:
     """No progress bars."""
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit code 2
-        raise InputError(f"{self.prog}: {message}")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="render-demo", description=__doc__.split("\n\n")[0],
+    parser = OneLineParser(prog="render-demo", description=__doc__.split("\n\n")[0],
                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("input", help="animated .glb/.gltf, npz sequence, or static mesh")
     parser.add_argument("--out", default=DemoConfig.out, help="output folder (written atomically)")

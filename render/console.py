@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator, TypeVar
 
-from .errors import Mesh4DError
+from .errors import InputError, Mesh4DError
 
 T = TypeVar("T")
 
@@ -49,3 +50,10 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
     except MemoryError:
         print("error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
         return 2
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors become an :class:`InputError` (one line, exit code 2 through :func:`run_cli`)."""
+
+    def error(self, message):
+        raise InputError(f"{self.prog}: {message}")

@@ -24,6 +24,8 @@ from render.camera import default_camera, orthogonal_views
 from render.io.atomic import atomic_dir
 from render.io.mesh import vertex_normals
 
+from ..surface import interpolate, sample_surface
+
 from .procedural import (CREATURE_FAMILIES, CREATURE_MOTIONS, HELD_OUT_MOTIONS, HELD_OUT_SHAPES,
                          ORGANIC_FAMILIES, ORGANIC_MOTIONS, STICKING_FAMILIES, TEXTURES, AssetConfig,
                          ProceduralAsset, generate)
@@ -64,26 +66,7 @@ def render_clip(asset: ProceduralAsset, config: ClipConfig = ClipConfig()) -> Cl
     return Clip(asset, frames, masks)
 
 
-# --- surface samples -----------------------------------------------------------------------------
-
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
-    """Area-weighted surface samples: (face ids [N], barycentric coordinates [N, 3])."""
-    tri = vertices[faces].astype(np.float64)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    total = area.sum()
-    prob = area / total if total > 0 else np.full(len(faces), 1.0 / len(faces))
-    face_ids = rng.choice(len(faces), size=count, p=prob)
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    return face_ids, bary
-
-
-def interpolate(values: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, bary: np.ndarray) -> np.ndarray:
-    """Barycentric interpolation of per-vertex values. Shape: values [..., V, C] -> [..., N, C]."""
-    corners = faces[face_ids]  # [N, 3]
-    return np.einsum("...nkc,nk->...nc", values[..., corners, :], bary)
-
+# --- training samples ----------------------------------------------------------------------------
 
 @dataclass
 class TrainingSample:
@@ -134,12 +117,13 @@ TRAIN_SEED_OFFSET = 1_000_000
 """Training seeds start here; benchmark seeds lie below it, so the two never share an asset."""
 
 
-def training_config(index: int, frames: tuple[int, int] = (24, 96)) -> AssetConfig:
-    """The ``index``-th training asset: training shape and motion families only, sticking cases included."""
-    rng = np.random.default_rng(TRAIN_SEED_OFFSET + index)
+def training_config(index: int, frames: tuple[int, int] = (24, 96), offset: int = TRAIN_SEED_OFFSET) -> AssetConfig:
+    """The ``index``-th training asset: training shape and motion families only, sticking cases included.
+    (Another ``offset`` gives a disjoint in-distribution set, e.g. for validation.)"""
+    rng = np.random.default_rng(offset + index)
     family = str(rng.choice(TRAIN_SHAPES + STICKING_FAMILIES, p=None))
     motions = TRAIN_ORGANIC_MOTIONS if family in ORGANIC_FAMILIES else TRAIN_CREATURE_MOTIONS
-    return AssetConfig(seed=TRAIN_SEED_OFFSET + index, family=family, motion=str(rng.choice(motions)),
+    return AssetConfig(seed=offset + index, family=family, motion=str(rng.choice(motions)),
                        frames=int(rng.integers(frames[0], frames[1] + 1)), resolution=int(rng.integers(40, 100)),
                        texture=str(rng.choice(TEXTURES)), amplitude=float(rng.uniform(0.6, 1.3)),
                        yaw_deg=float(rng.uniform(0, 360)))

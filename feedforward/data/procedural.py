@@ -161,9 +161,8 @@ def _creature_skeleton(family: str, rng: np.random.Generator) -> Skeleton:
             shoulder = sk.bones[torso[-1]].tail + [side * (r * 1.3 + gap), -0.05, 0]
             direction = [0, -1, 0] if family == "arms_against_torso" else [side * u(0.3, 1.0), -1, 0]
             sk.limb(torso[-1], shoulder, direction, [u(0.15, 0.22)] * 2, r * 0.4, r * 0.28, "arm", side, 1)
-        head = sk.limb(torso[-1], sk.bones[torso[-1]].tail, [0, 1, u(-0.2, 0.3)], [u(0.06, 0.1), u(0.14, 0.2)],
-                       r * 0.5, r * 1.0, "head")
-        del head
+        sk.limb(torso[-1], sk.bones[torso[-1]].tail, [0, 1, u(-0.2, 0.3)], [u(0.06, 0.1), u(0.14, 0.2)],
+                r * 0.5, r * 1.0, "head")
     elif family == "serpent":
         n = int(rng.integers(5, 12))
         r = u(0.05, 0.09)

@@ -1,0 +1,248 @@
+"""Training of the Motion 3-to-4 network on the project's synthetic clips.
+
+MSE on tracked surface-point positions (fixed barycentric coordinates per face across frames); AdamW
+(lr 4e-4, betas 0.9/0.95, weight decay 0.05), cosine schedule with linear warm-up, gradient clipping at
+1.0, bf16 autocast where the hardware has it (CUDA with bf16); resumable safetensors checkpoints with
+their config. Scale-out: run under ``torchrun`` and it uses DistributedDataParallel (gloo on the CPU,
+NCCL on GPUs).
+
+    mesh4d-train --out out/train --steps 3000
+    torchrun --nproc_per_node 2 -m feedforward.train --out out/train-ddp --steps 10
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from render.camera import default_camera
+
+from .checkpoint import load_model, load_optimizer, save_model, save_optimizer
+from .data.clips import ClipCache, ClipConfig, TrainingSample, WindowDataset, collate, training_config
+from .model import MotionNetwork, NetworkConfig
+
+VALIDATION_SEED_OFFSET = 500_000
+"""Validation clips: training families, seeds between the benchmark's (< 500k) and training's (>= 1M)."""
+
+
+@dataclass
+class TrainConfig:
+    out: str = "out/train"
+    """Folder for checkpoints, the log and the curve."""
+    steps: int = 3000
+    """Optimiser steps."""
+    batch: int = 4
+    """Windows per step (per process under DDP)."""
+    lr: float = 4e-4
+    """Peak learning rate."""
+    betas: tuple[float, float] = (0.9, 0.95)
+    """AdamW betas."""
+    weight_decay: float = 0.05
+    """AdamW weight decay."""
+    warmup: int = 100
+    """Linear warm-up steps before the cosine decay."""
+    clip_grad: float = 1.0
+    """Gradient-norm clipping."""
+    window: int = 12
+    """Frames per training window."""
+    strides: tuple[int, ...] = (1, 2, 4)
+    """Temporal strides of the windows."""
+    tracked_points: int = 512
+    """Supervised points per window (decoder queries)."""
+    clips: int = 400
+    """Training clips (cached on disk, generated on first use)."""
+    validation_clips: int = 16
+    """Held-out validation clips (training families, separate seeds)."""
+    cache: str = "out/cache"
+    """Clip cache folder."""
+    clip_size: int = 128
+    """Rendered size of cached training clips."""
+    validate_every: int = 250
+    """Steps between validations and checkpoints."""
+    seed: int = 0
+    """Seed of initialisation and window sampling."""
+    workers: int = 1
+    """DataLoader worker processes."""
+    resume: bool = True
+    """Continue from OUT/last.safetensors when present."""
+    bf16: str = "auto"
+    """bf16 autocast: auto (CUDA with bf16 only), on, off."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """The network."""
+
+
+def lr_at(step: int, config: TrainConfig) -> float:
+    if step < config.warmup:
+        return config.lr * (step + 1) / config.warmup
+    progress = (step - config.warmup) / max(1, config.steps - config.warmup)
+    return config.lr * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def batch_inputs(batch: TrainingSample, config: NetworkConfig, device) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Network inputs and targets of a batch: shape-encoder points, decoder queries (the tracked points at
+    the window's first frame) with their frame-0 projections, and the tracked positions to predict."""
+    points = batch.points.to(device)                  # [B, L, N, 3]
+    normals, colors = batch.normals.to(device), batch.colors.to(device)
+    ref = points[:, 0]
+    camera = default_camera(config.image_size, config.image_size)
+    uv, _ = camera.project(ref)
+    uv = torch.stack([uv[..., 0] / camera.width * 2 - 1, uv[..., 1] / camera.height * 2 - 1], dim=-1)
+    n_shape = min(config.points, ref.shape[1])
+    inputs = [batch.video.to(device), ref[:, :n_shape], normals[:, :n_shape], colors[:, :n_shape], ref, normals,
+              colors, uv]
+    return inputs, points
+
+
+def rec_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Squared L2 distance averaged over frames and points (the paper's Rec MSE)."""
+    return ((pred - target) ** 2).sum(-1).mean()
+
+
+def _distributed() -> tuple[int, int]:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def validate(model: MotionNetwork, paths: list[Path], config: TrainConfig, device) -> float:
+    ds = WindowDataset(paths, points=config.tracked_points, length=config.window, strides=config.strides,
+                       seed=12345)
+    model.eval()
+    losses = []
+    with torch.no_grad():
+        for i in range(len(ds)):
+            inputs, target = batch_inputs(collate([ds[i]]), config.network, device)
+            losses.append(float(rec_mse(model(*inputs), target)))
+    model.train()
+    return float(np.mean(losses))
+
+
+def train(config: TrainConfig, log=print) -> Path:
+    """Train (or resume) and return the folder with ``last.safetensors`` and ``best.safetensors``."""
+    rank, world = _distributed()
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
+    torch.manual_seed(config.seed)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = ClipCache(config.cache, ClipConfig(size=config.clip_size, views=1))
+    # every rank renders its share of the cache first, then all of them see every clip
+    for i in range(rank, config.clips, world):
+        cache.get(training_config(i))
+    if world > 1:
+        dist.barrier()
+    paths = [cache.path(training_config(i)) for i in range(config.clips)]
+    val_paths = [cache.get(training_config(i, offset=VALIDATION_SEED_OFFSET))
+                 for i in range(config.validation_clips)] if rank == 0 else []
+
+    model = MotionNetwork(config.network).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
+    step, best, history = 0, math.inf, []
+    if config.resume and (out / "last.safetensors").is_file() and (out / "optimizer.safetensors").is_file():
+        state, _ = load_model(out / "last.safetensors", device=str(device))
+        model.load_state_dict(state.state_dict())
+        extra = load_optimizer(out / "optimizer.safetensors", optimizer)
+        step, best, history = extra["step"], extra["best"], extra["history"]
+        log(f"resumed at step {step}")
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    dataset = WindowDataset(paths, points=config.tracked_points, length=config.window, strides=config.strides,
+                            samples_per_clip=10_000, seed=config.seed + 7919 * rank)
+    sampler = torch.utils.data.RandomSampler(dataset, replacement=True, num_samples=10**9,
+                                             generator=torch.Generator().manual_seed(config.seed + rank))
+    loader = iter(torch.utils.data.DataLoader(dataset, batch_size=config.batch, sampler=sampler, collate_fn=collate,
+                                              num_workers=config.workers, persistent_workers=config.workers > 0))
+    use_bf16 = config.bf16 == "on" or (config.bf16 == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported())
+    t0 = time.perf_counter()
+    model.train()
+    while step < config.steps:
+        batch = next(loader)
+        inputs, target = batch_inputs(batch, config.network, device)
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, config)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
+            pred = ddp(*inputs)
+        loss = rec_mse(pred.float(), target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad))
+        optimizer.step()
+        step += 1
+        record = {"step": step, "loss": float(loss.detach()), "lr": lr_at(step - 1, config), "grad_norm": grad_norm,
+                  "seconds": time.perf_counter() - t0}
+        if rank == 0 and (step % config.validate_every == 0 or step == config.steps):
+            record["val_rec_mse"] = validate(model, val_paths, config, device)
+            history.append(record)
+            meta = {"step": step, "train": asdict(config) | {"network": config.network.to_dict()},
+                    "val_rec_mse": record["val_rec_mse"]}
+            save_model(out / "last.safetensors", model, meta)
+            if record["val_rec_mse"] < best:
+                best = record["val_rec_mse"]
+                save_model(out / "best.safetensors", model, meta)
+            save_optimizer(out / "optimizer.safetensors", optimizer, {"step": step, "best": best, "history": history})
+            log(f"step {step}: loss {record['loss']:.5f}, val Rec MSE {record['val_rec_mse']:.5f}, "
+                f"{record['seconds']:.0f} s")
+        if rank == 0:
+            with open(out / "log.jsonl", "a") as fh:
+                fh.write(json.dumps(record) + "\n")
+    if world > 1:
+        dist.barrier()
+    return out
+
+
+
+def _parser():
+    from render.console import OneLineParser
+
+    p = OneLineParser(prog="mesh4d-train", description="Train the Motion 3-to-4 network on synthetic clips.")
+    for f in TrainConfig.__dataclass_fields__.values():
+        if f.name in ("network", "strides", "betas"):
+            continue
+        default = f.default
+        kind = type(default)
+        if kind is bool:
+            p.add_argument(f"--{f.name.replace('_', '-')}", type=lambda s: s.lower() in ("1", "true", "yes", "on"),
+                           default=default, metavar="BOOL")
+        else:
+            p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=default)
+    for f in NetworkConfig.__dataclass_fields__.values():
+        kind = type(f.default)
+        if kind is bool:
+            p.add_argument(f"--net-{f.name.replace('_', '-')}", type=lambda s: s.lower() in ("1", "true", "yes", "on"),
+                           default=f.default, metavar="BOOL")
+        else:
+            p.add_argument(f"--net-{f.name.replace('_', '-')}", type=kind, default=f.default)
+    return p
+
+
+def config_from_args(argv: list[str]) -> TrainConfig:
+    args = vars(_parser().parse_args(argv))
+    network = NetworkConfig(**{k[4:]: v for k, v in args.items() if k.startswith("net_")})
+    return TrainConfig(**{k: v for k, v in args.items() if not k.startswith("net_")}, network=network)
+
+
+def main(argv: list[str]) -> int:
+    config = config_from_args(argv)
+    out = train(config)
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    print(f"checkpoints in {out}")
+    return 0
+
+
+def entrypoint() -> None:
+    from render.console import run_cli
+
+    raise SystemExit(run_cli(main))
+
+
+if __name__ == "__main__":
+    entrypoint()
