@@ -18,8 +18,13 @@ from render.io.atomic import atomic_path
 from .model import MotionNetwork, NetworkConfig
 
 
+FROZEN_PREFIX = "image_encoder.backbone."
+
+
 def save_model(path: str | Path, model: MotionNetwork, extra: dict | None = None) -> None:
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    # a frozen DINOv2 backbone is the user's own file (config.dinov2_path), not part of the checkpoint
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()
+             if not k.startswith(FROZEN_PREFIX)}
     metadata = {"config": json.dumps(model.config.to_dict()), "extra": json.dumps(extra or {})}
     with atomic_path(path) as tmp:
         save_file(state, str(tmp), metadata=metadata)
@@ -47,7 +52,7 @@ def load_model(path: str | Path, device: str = "cpu") -> tuple[MotionNetwork, di
         raise
     except Exception as exc:
         raise InputError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from None
-    if unexpected or [k for k in missing if not k.startswith("image_encoder.backbone.")]:
+    if unexpected or [k for k in missing if not k.startswith(FROZEN_PREFIX)]:
         raise InputError(f"checkpoint {path} does not match its config (missing {missing[:3]}, unexpected {unexpected[:3]})")
     return model.to(device).eval(), meta.get("extra", {})
 

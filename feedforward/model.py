@@ -53,6 +53,11 @@ class NetworkConfig:
     """Ablation switch (supplementary Table 4)."""
     pixel_aligned: bool = True
     """Add frame-0 image features at each query's projection to the decoder queries."""
+    frame_pixels: int = 0
+    """Radius r: each query also reads a (2r+1)^2 grid of colours around its frame-0 projection in every
+    frame (and their change from frame 0), direct local evidence of motion; 0 turns it off."""
+    frame_pixel_spacing: float = 2.0
+    """Spacing of that grid in pixels of the network's input size."""
     predict_offsets: bool = True
     """Predict offsets from the rest pose (zero-initialised head) instead of absolute positions."""
     decode_chunk: int = 4096
@@ -154,14 +159,18 @@ class CrossDecoder(nn.Module):
         self.out = nn.Linear(width, width)
 
     def forward(self, queries: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
-        b, v, d = queries.shape
+        """queries [B, V, d] (shared by all frames) or [B, T, V, d] (per frame)."""
+        per_frame = queries.ndim == 4
+        b, v, d = queries.shape[0], queries.shape[-2], queries.shape[-1]
         t, k, h = motion.shape[1], motion.shape[2], self.heads
-        q = self.q_norm(self.q(self.norm_q(queries)).view(b, 1, v, h, d // h)).permute(0, 1, 3, 2, 4)
+        tq = t if per_frame else 1
+        q = self.q_norm(self.q(self.norm_q(queries)).view(b, tq, v, h, d // h)).permute(0, 1, 3, 2, 4)
         ctx = self.norm_ctx(motion)
         keys = self.k_norm(self.k(ctx).view(b, t, k, h, d // h)).permute(0, 1, 3, 2, 4)
         values = self.v(ctx).view(b, t, k, h, d // h).permute(0, 1, 3, 2, 4)
         y = F.scaled_dot_product_attention(q.expand(b, t, h, v, d // h), keys, values)  # [B, T, h, V, d/h]
-        return queries[:, None] + self.out(y.permute(0, 1, 3, 2, 4).reshape(b, t, v, d))
+        base = queries if per_frame else queries[:, None]
+        return base + self.out(y.permute(0, 1, 3, 2, 4).reshape(b, t, v, d))
 
 
 class ShapeEncoder(nn.Module):
@@ -226,6 +235,8 @@ class MotionNetwork(nn.Module):
         self.frame_blocks = nn.ModuleList(Block(d, config.heads) for _ in range(config.blocks - config.blocks // 2))
         self.decoder = CrossDecoder(d, config.heads)
         self.pixel_proj = nn.Linear(d, d) if config.pixel_aligned else None
+        samples = (2 * config.frame_pixels + 1) ** 2
+        self.frame_pixel_proj = nn.Linear(6 * samples, d) if config.frame_pixels > 0 else None
         self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))
         if config.predict_offsets:
             nn.init.zeros_(self.head[-1].weight)
@@ -236,7 +247,7 @@ class MotionNetwork(nn.Module):
         """Motion tokens per frame and the frame-0 feature map.
 
         Shape: video [B, T, 3, H, W]; points, normals, colors [B, N, 3] (surface samples of the reference)
-        -> (motion [B, T, K, d], fmap0 [B, d, h, w])."""
+        -> (motion [B, T, K, d], fmap0 [B, d, h, w], frames [B, T, 3, S, S] resized to the input size)."""
         b, t = video.shape[:2]
         c = self.config
         shape = self.shape_encoder(self.point_embed(points, normals, colors))  # [B, K, d]
@@ -265,11 +276,11 @@ class MotionNetwork(nn.Module):
                 tokens = self.frame_blocks[k](tokens.reshape(b * t, n, d)).view(b, t, n, d)
         k_tokens = c.shape_tokens
         fmap0 = fmap.view(b, t, *fmap.shape[1:])[:, 0]
-        return tokens[:, :, :k_tokens], fmap0
+        return tokens[:, :, :k_tokens], fmap0, frames.view(b, t, *frames.shape[1:])
 
     # --- decoding --------------------------------------------------------------------------------
     def decode(self, motion: torch.Tensor, fmap0: torch.Tensor, vertices: torch.Tensor, normals: torch.Tensor,
-               colors: torch.Tensor, uv: torch.Tensor | None = None) -> torch.Tensor:
+               colors: torch.Tensor, uv: torch.Tensor | None = None, frames: torch.Tensor | None = None) -> torch.Tensor:
         """Positions of query vertices in every frame.
 
         Shape: motion [B, T, K, d]; vertices/normals/colors [B, V, 3] (rest pose); uv [B, V, 2] projections
@@ -281,13 +292,28 @@ class MotionNetwork(nn.Module):
             if self.pixel_proj is not None and uv is not None:
                 sampled = F.grid_sample(fmap0, uv[:, sl, None].to(fmap0.dtype), align_corners=False)  # [B, d, v, 1]
                 q = q + self.pixel_proj(sampled[..., 0].transpose(1, 2))
+            if self.frame_pixel_proj is not None and uv is not None and frames is not None:
+                q = q[:, None] + self.frame_pixel_proj(self._frame_pixels(frames, uv[:, sl]))  # [B, T, v, d]
             delta = self.head(self.decoder(q, motion))  # [B, T, v, 3]
             out.append(vertices[:, None, sl] + delta if self.config.predict_offsets else delta)
         return torch.cat(out, dim=2)
 
+    def _frame_pixels(self, frames: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """Colours around each query's frame-0 projection in every frame, and their change from frame 0.
+        Shape: frames [B, T, 3, H, W], uv [B, v, 2] -> [B, T, v, 6 S]."""
+        b, t = frames.shape[:2]
+        r, size = self.config.frame_pixels, self.config.image_size
+        steps = torch.arange(-r, r + 1, device=uv.device, dtype=uv.dtype) * (2 * self.config.frame_pixel_spacing / size)
+        oy, ox = torch.meshgrid(steps, steps, indexing="ij")
+        grid = uv[:, :, None] + torch.stack([ox.flatten(), oy.flatten()], dim=-1)  # [B, v, S, 2]
+        grid = grid[:, None].expand(b, t, *grid.shape[1:]).flatten(0, 1)
+        colours = F.grid_sample(frames.flatten(0, 1), grid.to(frames.dtype), align_corners=False)  # [B*T, 3, v, S]
+        colours = colours.view(b, t, 3, grid.shape[1], -1).permute(0, 1, 3, 2, 4).flatten(-2)  # [B, T, v, 3S]
+        return torch.cat([colours, colours - colours[:, :1]], dim=-1)
+
     def forward(self, video, points, point_normals, point_colors, vertices, normals, colors, uv=None):
-        motion, fmap0 = self.encode(video, points, point_normals, point_colors)
-        return self.decode(motion, fmap0, vertices, normals, colors, uv)
+        motion, fmap0, frames = self.encode(video, points, point_normals, point_colors)
+        return self.decode(motion, fmap0, vertices, normals, colors, uv, frames)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -99,7 +99,20 @@ def static_method(case: BenchmarkCase) -> np.ndarray:
     return np.repeat(case.gt.vertices[:1], case.gt.num_frames, axis=0)
 
 
-METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {"static": static_method}
+_PREDICTORS: dict = {}
+
+
+def raw_method(case: BenchmarkCase) -> np.ndarray:
+    """The feed-forward network (the shipped checkpoint) on the input view."""
+    from feedforward.predict import SHIPPED_CHECKPOINT, MotionPredictor
+
+    if "raw" not in _PREDICTORS:
+        _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(SHIPPED_CHECKPOINT)
+    gt = case.gt
+    return _PREDICTORS["raw"].predict_normalized(case.video, gt.vertices[0], gt.faces, gt.colors)
+
+
+METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {"static": static_method, "raw": raw_method}
 """Method name -> function from a case to predicted vertices [T, V, 3] in the case's normalised space."""
 
 

@@ -146,3 +146,12 @@ def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
                             timeout=280)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "run" / "last.safetensors").is_file()
+
+
+def test_ablation_command_prints_the_table(tmp_path, capsys):
+    from feedforward import ablate
+
+    args = _tiny_train_args(tmp_path, 2)
+    assert ablate.main(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n| ") >= 4 and "no reference token" in out and "val Rec MSE" in out
