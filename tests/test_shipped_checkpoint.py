@@ -1,0 +1,49 @@
+"""The shipped checkpoint: beats the static baseline on a held-out clip; windows join without jumps."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from feedforward.checkpoint import load_model
+from feedforward.model import MotionNetwork
+from feedforward.predict import MotionPredictor
+
+
+@pytest.fixture(scope="module")
+def held_out_case():
+    from feedforward.data.procedural import AssetConfig
+    from refine.benchmark import procedural_case
+
+    # seed 41 is in neither the benchmark (11-33) nor training (>= 1,000,000); hexapod is a held-out family
+    return procedural_case(AssetConfig(41, "hexapod", "walk", 24, resolution=40, yaw_deg=30), ["held_out_shape"], 96)
+
+
+def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_out_case):
+    from feedforward import metrics
+    from refine.benchmark import raw_method, static_method
+
+    gt = held_out_case.gt.vertices
+    raw = metrics.trajectory_errors(raw_method(held_out_case), gt)["rec_mse"]
+    static = metrics.trajectory_errors(static_method(held_out_case), gt)["rec_mse"]
+    assert raw < static, (raw, static)
+
+
+def test_trained_windows_join_without_jumps(held_out_case):
+    from feedforward.predict import SHIPPED_CHECKPOINT
+
+    model, _ = load_model(SHIPPED_CHECKPOINT)
+    case = held_out_case
+    args = (case.video, case.gt.vertices[0], case.gt.faces, case.gt.colors)
+    whole = MotionPredictor(model).predict_normalized(*args)
+    windowed_model = MotionNetwork(replace(model.config, window=9, window_stride=8))
+    windowed_model.load_state_dict(model.state_dict())
+    windowed = MotionPredictor(windowed_model).predict_normalized(*args)  # seams after frames 8 and 16
+    step = np.linalg.norm(np.diff(windowed, axis=0), axis=-1).mean(axis=1)  # [T - 1]
+    seams = step[[7, 15]]  # frame 8 -> 9 and 16 -> 17 cross a seam
+    inside = np.delete(step, [7, 15])
+    assert seams.max() < 3 * np.median(inside) + 1e-3, (seams, np.median(inside))
+    motion = np.linalg.norm(whole - whole[:1], axis=-1).mean()
+    assert np.linalg.norm(windowed - whole, axis=-1).mean() < 0.5 * motion + 1e-4
