@@ -199,27 +199,23 @@ def train(config: TrainConfig, log=print) -> Path:
 
 
 
+def _add_fields(parser, cls, prefix: str = "", skip: tuple[str, ...] = ()) -> None:
+    """One option per dataclass field (its type from the default; booleans take true/false)."""
+    as_bool = lambda text: text.lower() in ("1", "true", "yes", "on")
+    for f in cls.__dataclass_fields__.values():
+        if f.name in skip:
+            continue
+        kind = type(f.default)
+        parser.add_argument(f"--{prefix}{f.name.replace('_', '-')}", type=as_bool if kind is bool else kind,
+                            default=f.default, metavar="BOOL" if kind is bool else None)
+
+
 def _parser():
     from render.console import OneLineParser
 
     p = OneLineParser(prog="mesh4d-train", description="Train the Motion 3-to-4 network on synthetic clips.")
-    for f in TrainConfig.__dataclass_fields__.values():
-        if f.name in ("network", "strides", "betas"):
-            continue
-        default = f.default
-        kind = type(default)
-        if kind is bool:
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=lambda s: s.lower() in ("1", "true", "yes", "on"),
-                           default=default, metavar="BOOL")
-        else:
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=default)
-    for f in NetworkConfig.__dataclass_fields__.values():
-        kind = type(f.default)
-        if kind is bool:
-            p.add_argument(f"--net-{f.name.replace('_', '-')}", type=lambda s: s.lower() in ("1", "true", "yes", "on"),
-                           default=f.default, metavar="BOOL")
-        else:
-            p.add_argument(f"--net-{f.name.replace('_', '-')}", type=kind, default=f.default)
+    _add_fields(p, TrainConfig, skip=("network", "strides", "betas"))
+    _add_fields(p, NetworkConfig, prefix="net-")
     return p
 
 

@@ -75,16 +75,16 @@ def load_sequence(path: Path, clip: str | None, fps: float, max_frames: int) -> 
     suffix = path.suffix.lower()
     if not path.exists():
         raise MeshError(f"input not found: {path}")
+    asset = GltfAsset(path) if suffix in (".glb", ".gltf") else None
     if suffix == ".npz":
         sequence = load_npz(path)
-    elif suffix in (".glb", ".gltf") and GltfAsset(path).clip_names():
-        asset = GltfAsset(path)
+    elif asset is not None and asset.clip_names():
         start, end = asset.clip_duration(clip)
         if (end - start) * fps + 1 > max_frames:
             raise InputError(f"clip is {end - start:.1f} s, more than {max_frames} frames at {fps} fps")
         sequence = asset.animate(clip, fps)
     else:
-        mesh = load_mesh(path)
+        mesh = asset.rest_mesh() if asset is not None else load_mesh(path)
         sequence = MeshSequence(mesh.vertices[None], mesh.faces, fps, mesh.colors, name=mesh.name)
     if sequence.num_frames > max_frames:
         raise InputError(f"{path} has {sequence.num_frames} frames, more than --max-frames {max_frames}")
