@@ -15,7 +15,7 @@ sequence is normalised by frame 0 to the [-0.5, 0.5] cube, the object faces +Z w
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -79,9 +79,6 @@ class ProceduralAsset:
     parts: np.ndarray
     stuck: np.ndarray
     part_names: list[str] = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        return asdict(self.config)
 
 
 # --- skeletons -----------------------------------------------------------------------------------

@@ -79,7 +79,8 @@ class MeshSequence:
         self.faces, self.colors = rest.faces, rest.colors
         if not np.isfinite(self.vertices).all():
             bad = int(np.argwhere(~np.isfinite(self.vertices).all(axis=(1, 2)))[0, 0])
-            raise MeshError(f"sequence {self.name or ''} has NaN or infinite vertices in frame {bad}".replace("  ", " "))
+            label = f"sequence {self.name}" if self.name else "sequence"
+            raise MeshError(f"{label} has NaN or infinite vertices in frame {bad}")
         if self.times is None:
             self.times = np.arange(len(self.vertices), dtype=np.float64) / self.fps
 
