@@ -49,6 +49,8 @@ class BenchmarkCase:
     stuck: np.ndarray
     source: str = "procedural"
     config: dict = field(default_factory=dict)
+    unseen_renders: dict = field(default_factory=dict, repr=False)
+    """(size, seed) -> ground-truth renders of the unseen views, shared by every method evaluated."""
 
 
 def evaluation_configs(long_frames: int = 160, short_frames: int = 32) -> list[tuple[AssetConfig, list[str]]]:
@@ -130,10 +132,12 @@ def evaluate(case: BenchmarkCase, pred: np.ndarray, size: int, samples: int, see
     result["cd"], result["fscore"] = float(chamfer["cd"].mean()), float(chamfer["fscore"].mean())
     unseen = orthogonal_views(default_camera(size, size))[1:]
     renderer = Renderer(case.gt.faces, case.gt.colors, RenderConfig(spp=4, seed=seed))
+    if (size, seed) not in case.unseen_renders:
+        case.unseen_renders[(size, seed)] = [renderer.render_numpy(gt[t], unseen, seed=seed + t) for t in range(len(gt))]
     ious, psnrs, percs = [], [], []
     for t in range(len(gt)):
         p_rgb, p_a = renderer.render_numpy(pred[t], unseen, seed=seed + t)
-        g_rgb, g_a = renderer.render_numpy(gt[t], unseen, seed=seed + t)
+        g_rgb, g_a = case.unseen_renders[(size, seed)][t]
         for c in range(len(unseen)):
             ious.append(metrics.silhouette_iou(p_a[0, c], g_a[0, c]))
             psnrs.append(metrics.psnr(p_rgb[0, c], g_rgb[0, c]))

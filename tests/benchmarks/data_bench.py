@@ -12,6 +12,7 @@ import argparse
 import resource
 import tempfile
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -31,7 +32,7 @@ def main() -> None:
     counts = []
     for i in range(args.clips):
         c = training_config(i)
-        c = AssetConfig(c.seed, c.family, c.motion, args.frames, c.fps, c.resolution, c.texture, c.amplitude, c.yaw_deg)
+        c = replace(c, frames=args.frames)
         t0 = time.perf_counter()
         asset = generate(c)
         t1 = time.perf_counter()
