@@ -1,6 +1,9 @@
-"""Make the bundled example ``examples/wiggle.glb``: a striped worm undulating for 2 s at 24 fps.
+"""Make the bundled examples: ``wiggle.glb``, a striped worm undulating for 2 s at 24 fps (the animated
+ground truth, written through the project's own morph-target exporter), and the input of the ``refine``
+example made from it: ``wiggle_frame0.ply`` (the reference mesh, frame 0's pose, vertex colours) and
+``wiggle_front.mp4`` (its first second seen by the default camera, on black).
 
-Procedural and seeded, so it is reproducible; written through the project's own morph-target exporter.
+Procedural, so it is reproducible.
 
     .venv/bin/python examples/make_example.py
 """
@@ -16,6 +19,7 @@ from render.io.export import write_morph_glb
 from render.io.mesh import MeshSequence
 
 FRAMES, FPS = 48, 24.0
+VIDEO_FRAMES, VIDEO_SIZE = 24, 256
 
 
 def worm_rest() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -51,6 +55,24 @@ def main() -> None:
     out = Path(__file__).with_name("wiggle.glb")
     write_morph_glb(out, MeshSequence(frames.astype(np.float32), f, FPS, c.astype(np.float32), name="wiggle"))
     print(f"wrote {out}: {frames.shape[0]} frames, {frames.shape[1]} vertices")
+    make_refine_example(frames, f, c)
+
+
+def make_refine_example(frames: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> None:
+    from render.camera import default_camera
+    from render.io.mesh import Normalization
+    from render.io.video import write_video
+    from render.renderer import RenderConfig, Renderer
+
+    here = Path(__file__).parent
+    mesh = trimesh.Trimesh(frames[0], faces, vertex_colors=(np.clip(colors, 0, 1) * 255).astype(np.uint8),
+                           process=False)
+    mesh.export(here / "wiggle_frame0.ply")
+    norm = Normalization.fit(frames[0])
+    renderer = Renderer(faces, colors.astype(np.float32), RenderConfig(spp=16))
+    rgb, _ = renderer.render_numpy(norm.apply(frames[:VIDEO_FRAMES]), default_camera(VIDEO_SIZE, VIDEO_SIZE), seed=0)
+    write_video(here / "wiggle_front.mp4", rgb[:, 0], FPS)
+    print(f"wrote {here / 'wiggle_frame0.ply'} and {here / 'wiggle_front.mp4'} ({VIDEO_FRAMES} frames)")
 
 
 if __name__ == "__main__":

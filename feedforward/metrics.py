@@ -40,6 +40,18 @@ def trajectory_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     return {"traj_l2": float(np.sqrt(squared).mean()), "rec_mse": float(squared.mean())}
 
 
+def edge_length_distortion(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray) -> float:
+    """Mean relative edge-length change | |e'| / |e| - 1 | over all mesh edges and frames (0: every edge
+    keeps its rest length). Shape: rest [V, 3], deformed [T, V, 3]."""
+    from regularizers.arap import mesh_edges
+
+    e = mesh_edges(faces)
+    rest_len = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=-1)
+    def_len = np.linalg.norm(deformed[:, e[:, 0]] - deformed[:, e[:, 1]], axis=-1)
+    ok = rest_len > 1e-12
+    return float(np.abs(def_len[:, ok] / rest_len[ok] - 1).mean())
+
+
 def sample_points(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
     """Area-weighted uniform surface samples. Shape: [V, 3], [F, 3] -> [count, 3]."""
     face_ids, bary = sample_surface(vertices, faces, count, rng)

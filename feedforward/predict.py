@@ -48,8 +48,10 @@ class MotionPredictor:
 
     @torch.no_grad()
     def predict_normalized(self, frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
-                           camera: Camera | None = None) -> np.ndarray:
-        """Shape: frames [T, H, W, 3] in [0, 1]; vertices [V, 3] in the normalised cube -> [T, V, 3]."""
+                           camera: Camera | None = None, track=None) -> np.ndarray:
+        """Shape: frames [T, H, W, 3] in [0, 1]; vertices [V, 3] in the normalised cube -> [T, V, 3].
+
+        ``track(iterable, total, description)`` (optional) wraps the loop over windows for a progress bar."""
         c = self.model.config
         camera = camera or default_camera(c.image_size, c.image_size)
         rng = np.random.default_rng(self.seed)
@@ -66,7 +68,8 @@ class MotionPredictor:
         uv = torch.stack([uv[:, 0] / camera.width * 2 - 1, uv[:, 1] / camera.height * 2 - 1], dim=-1)
         video = torch.as_tensor(np.asarray(frames, np.float32)).permute(0, 3, 1, 2)
         out = np.empty((len(frames),) + vertices.shape, np.float32)
-        for ids in window_plan(len(frames), c.window, c.window_stride):
+        plan = window_plan(len(frames), c.window, c.window_stride)
+        for ids in (track(plan, len(plan), "predicting") if track else plan):
             pred = self.model(video[ids][None].to(self.device), t(pts), t(pn), t(pc), t(vertices), t(vn), t(colors),
                               uv[None].to(self.device))[0]
             out[ids] = pred.cpu().numpy()

@@ -199,19 +199,8 @@ def train(config: TrainConfig, log=print) -> Path:
 
 
 
-def _add_fields(parser, cls, prefix: str = "", skip: tuple[str, ...] = ()) -> None:
-    """One option per dataclass field (its type from the default; booleans take true/false)."""
-    as_bool = lambda text: text.lower() in ("1", "true", "yes", "on")
-    for f in cls.__dataclass_fields__.values():
-        if f.name in skip:
-            continue
-        kind = type(f.default)
-        parser.add_argument(f"--{prefix}{f.name.replace('_', '-')}", type=as_bool if kind is bool else kind,
-                            default=f.default, metavar="BOOL" if kind is bool else None)
-
-
 def _parser():
-    from render.console import OneLineParser
+    from render.console import OneLineParser, add_dataclass_options as _add_fields
 
     p = OneLineParser(prog="mesh4d-train", description="Train the Motion 3-to-4 network on synthetic clips.")
     _add_fields(p, TrainConfig, skip=("network", "strides", "betas"))

@@ -114,7 +114,31 @@ def raw_method(case: BenchmarkCase) -> np.ndarray:
     return _PREDICTORS["raw"].predict_normalized(case.video, gt.vertices[0], gt.faces, gt.colors)
 
 
-METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {"static": static_method, "raw": raw_method}
+def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np.ndarray]:
+    """Raw feed-forward frames refined against the input view (default :class:`RefineConfig`, or with
+    ``overrides``: the variants that chose the defaults)."""
+
+    def method(case: BenchmarkCase) -> np.ndarray:
+        from render.camera import default_camera
+
+        from .optimize import RefineConfig, Refiner, View
+
+        raw = raw_method(case)
+        gt = case.gt
+        refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, RefineConfig(**(overrides or {})))
+        size = case.video.shape[1]
+        return refiner.refine(raw, [View(default_camera(size, size), case.video, case.masks)]).vertices
+
+    return method
+
+
+METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
+    "static": static_method, "raw": raw_method, "refined": refine_method(),
+    "refined_euclidean": refine_method({"geodesic": False}),
+    "refined_silhouette_only": refine_method({"w_perceptual": 0.0}),
+    "refined_ssim": refine_method({"w_perceptual": 0.0, "w_ssim": 0.05}),
+    "refined_pixel": refine_method({"w_perceptual": 0.0, "w_pixel": 0.05}),
+}
 """Method name -> function from a case to predicted vertices [T, V, 3] in the case's normalised space."""
 
 
@@ -126,6 +150,7 @@ def evaluate(case: BenchmarkCase, pred: np.ndarray, size: int, samples: int, see
     if pred.shape != gt.shape:
         raise InputError(f"{case.name}: prediction has shape {pred.shape}, expected {gt.shape}")
     result = metrics.trajectory_errors(pred, gt)
+    result["edge_distortion"] = metrics.edge_length_distortion(gt[0], pred, case.gt.faces)
     if case.stuck.any():
         result.update({f"stuck_{k}": v for k, v in metrics.trajectory_errors(pred[:, case.stuck], gt[:, case.stuck]).items()})
     chamfer = metrics.sequence_chamfer(pred, case.gt.faces, gt, case.gt.faces, samples=samples, seed=seed)
@@ -147,15 +172,15 @@ def evaluate(case: BenchmarkCase, pred: np.ndarray, size: int, samples: int, see
     return result
 
 
-COLUMNS = (("traj_l2", "traj L2"), ("rec_mse", "Rec MSE"), ("cd", "CD"), ("fscore", "F-score"),
-           ("iou_unseen", "IoU (unseen)"), ("psnr_unseen", "PSNR (unseen)"), ("perceptual_unseen", "perceptual (unseen)"))
+COLUMNS = (("edge_distortion", "edge distortion"), ("traj_l2", "traj L2"), ("rec_mse", "Rec MSE"), ("cd", "CD"), ("fscore", "F-score"),
+           ("stuck_traj_l2", "stuck traj L2"), ("iou_unseen", "IoU (unseen)"), ("psnr_unseen", "PSNR (unseen)"), ("perceptual_unseen", "perceptual (unseen)"))
 
 
 def markdown_table(rows: list[dict]) -> str:
     header = "| asset | subsets | frames | vertices | method | " + " | ".join(c[1] for c in COLUMNS) + " |"
     lines = [header, "|" + "---|" * (5 + len(COLUMNS))]
     for r in rows:
-        values = " | ".join(_fmt(r["metrics"][k]) for k, _ in COLUMNS)
+        values = " | ".join(_fmt(r["metrics"].get(k, float("nan"))) for k, _ in COLUMNS)
         lines.append(f"| {r['asset']} | {', '.join(r['subsets'])} | {r['frames']} | {r['vertices']:,} | {r['method']} | {values} |")
     lines += ["", "| aggregate | method | assets | " + " | ".join(c[1] for c in COLUMNS) + " |",
               "|" + "---|" * (3 + len(COLUMNS))]
@@ -165,6 +190,8 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def _fmt(x: float) -> str:
+    if not np.isfinite(x):
+        return "-"
     return f"{x:.4f}" if abs(x) < 10 else f"{x:.2f}"
 
 
@@ -177,7 +204,12 @@ def aggregates(rows: list[dict]):
         for name, keep in groups.items():
             chosen = [r for r in rows if r["method"] == method and keep(r)]
             if chosen:
-                yield name, method, len(chosen), {k: float(np.mean([r["metrics"][k] for r in chosen])) for k, _ in COLUMNS}
+                yield name, method, len(chosen), {k: _mean([r["metrics"].get(k, np.nan) for r in chosen]) for k, _ in COLUMNS}
+
+
+def _mean(values: list[float]) -> float:
+    values = [v for v in values if np.isfinite(v)]
+    return float(np.mean(values)) if values else float("nan")
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -203,8 +235,10 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def cases(size: int, assets_dir: Path | None, quick: bool = False) -> list[tuple[str, Callable[[], BenchmarkCase]]]:
-    """Lazy case builders (name, builder): building one renders it."""
+def cases(size: int, assets_dir: Path | None, quick: bool = False,
+          only: list[str] | None = None) -> list[tuple[str, Callable[[], BenchmarkCase]]]:
+    """Lazy case builders (name, builder): building one renders it. ``only``: keep the cases whose name
+    contains one of these strings."""
     out = []
     configs = evaluation_configs(long_frames=130 if quick else 160, short_frames=6 if quick else 32)
     if quick:
@@ -217,19 +251,23 @@ def cases(size: int, assets_dir: Path | None, quick: bool = False) -> list[tuple
         for file, clip in REAL_CLIPS:
             if (assets_dir / file).is_file():
                 out.append((f"{file}:{clip}", lambda f=file, c=clip: real_case(assets_dir / f, c, size)))
+    if only:
+        out = [(n, b) for n, b in out if any(o in n for o in only)]
+        if not out:
+            raise InputError(f"no benchmark case matches {', '.join(only)}")
     return out
 
 
 def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.CHAMFER_SAMPLES,
         assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
-        quiet: bool = False) -> list[dict]:
+        quiet: bool = False, only: list[str] | None = None) -> list[dict]:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise InputError(f"unknown method(s) {', '.join(unknown)}; available: {', '.join(METHODS)}")
     console = make_console(quiet)
     rows = []
     with atomic_dir(out, overwrite=overwrite) as tmp:
-        builders = cases(size, assets_dir, quick)
+        builders = cases(size, assets_dir, quick, only)
         with progress(console, quiet) as track:
             for name, build in track(builders, len(builders), "benchmark"):
                 case = build()
@@ -260,12 +298,14 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--samples", type=int, default=metrics.CHAMFER_SAMPLES, help="surface samples for CD")
     parser.add_argument("--assets", default=str(DEFAULT_ASSETS_DIR), help="folder of the real assets")
     parser.add_argument("--quick", action="store_true", help="two tiny cases (for tests)")
+    parser.add_argument("--cases", default="", help="comma-separated substrings: run only the matching cases")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     assets = Path(args.assets)
     run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
-        assets if assets.is_dir() else None, args.quick, args.overwrite, args.quiet)
+        assets if assets.is_dir() else None, args.quick, args.overwrite, args.quiet,
+        [c.strip() for c in args.cases.split(",") if c.strip()] or None)
     return 0
 
 

@@ -3,13 +3,16 @@
 LPIPS (Zhang et al. 2018, eq. 1): d(x, y) = sum_l 1/(H_l W_l) sum_hw || w_l * (f_l(x)_hw - f_l(y)_hw) ||^2, with
 f_l unit-normalised along channels. The default backbone here needs no downloaded weights: a fixed
 multi-scale filter bank (colour-opponent channels; Gaussian first and second derivatives at three
-octaves, rectified), so the metric works offline and is deterministic. A learned backbone (LPIPS/VGG
-weights a user has locally) plugs in through :class:`FeatureBackbone`.
+octaves, rectified), so the metric works offline and is deterministic. A learned backbone plugs in
+through :class:`FeatureBackbone`: :func:`load_lpips` builds real LPIPS (VGG-16 features at relu1_2,
+relu2_2, relu3_3, relu4_3 and relu5_3, LPIPS's input scaling and its learned per-channel weights) from
+weight files a user has locally; nothing is downloaded.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -100,3 +103,123 @@ class PerceptualLoss(torch.nn.Module):
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         return perceptual_distance(x, y, self.backbone).mean()
+
+
+# --- real LPIPS / VGG-16 from local weights --------------------------------------------------------------
+VGG16_STAGES = ((64, 2), (128, 2), (256, 3), (512, 3), (512, 3))
+"""(channels, convolutions) of VGG-16's five stages; each stage but the last ends in a 2x2 max-pool."""
+LPIPS_SHIFT = (-0.030, -0.088, -0.188)
+LPIPS_SCALE = (0.458, 0.448, 0.450)
+"""LPIPS's ScalingLayer constants, applied to images mapped to [-1, 1]."""
+
+
+class VGGBackbone(FeatureBackbone):
+    """VGG-16 ``features`` with torchvision's module indices (so its state dict loads as is); returns the
+    ReLU output at the end of every stage. ``stages`` can be shrunk for tests."""
+
+    def __init__(self, stages=VGG16_STAGES, lpips_scaling: bool = True):
+        super().__init__()
+        layers, taps, channels = [], [], 3
+        for s, (width, convs) in enumerate(stages):
+            if s > 0:
+                layers.append(torch.nn.MaxPool2d(2, 2))
+            for _ in range(convs):
+                layers += [torch.nn.Conv2d(channels, width, 3, padding=1), torch.nn.ReLU(inplace=False)]
+                channels = width
+            taps.append(len(layers) - 1)
+        self.features = torch.nn.Sequential(*layers)
+        self.taps = set(taps)
+        self.channels = [w for w, _ in stages]
+        self.lpips_scaling = lpips_scaling
+        self.register_buffer("shift", torch.tensor(LPIPS_SHIFT)[None, :, None, None])
+        self.register_buffer("scale", torch.tensor(LPIPS_SCALE)[None, :, None, None])
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        x = (images * 2 - 1 - self.shift) / self.scale if self.lpips_scaling else images
+        out = []
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in self.taps:
+                out.append(x)
+        return out
+
+
+def _load_state(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weights not found: {path}")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    state = torch.load(str(path), map_location="cpu", weights_only=True)
+    return state.get("state_dict", state) if isinstance(state, dict) else state
+
+
+def load_vgg16(path: str | Path, stages=VGG16_STAGES) -> VGGBackbone:
+    """VGG-16 features from a local torchvision-layout state dict (``features.N.weight``; a full
+    ``vgg16-*.pth`` with classifier keys works too). Loaded with ``weights_only=True`` or safetensors."""
+    state = _load_state(path)
+    model = VGGBackbone(stages)
+    features = {k: v for k, v in state.items() if k.startswith("features.")}
+    missing, unexpected = model.load_state_dict(features, strict=False)
+    missing = [m for m in missing if m not in ("shift", "scale")]
+    if missing or not features:
+        raise ValueError(f"{path} is not a VGG-16 features state dict (missing {missing[:3]})")
+    return model.eval().requires_grad_(False)
+
+
+def load_lpips_weights(path: str | Path, channels: list[int]) -> list[torch.Tensor]:
+    """LPIPS's learned per-channel weights (``lin{l}.model.1.weight`` [1, C_l, 1, 1], the layout of the
+    LPIPS package's ``vgg.pth``) -> list of [C_l] tensors."""
+    state = _load_state(path)
+    weights = []
+    for layer, c in enumerate(channels):
+        key = next((k for k in (f"lin{layer}.model.1.weight", f"lin{layer}.weight") if k in state), None)
+        if key is None:
+            raise ValueError(f"{path} has no LPIPS weights for layer {layer}")
+        w = state[key].reshape(-1).float()
+        if w.numel() != c:
+            raise ValueError(f"{path}: layer {layer} has {w.numel()} weights, the backbone has {c} channels")
+        weights.append(w)
+    return weights
+
+
+class LPIPS(torch.nn.Module):
+    """LPIPS distance from local weights: ``LPIPS(vgg_path, lin_path)``; without ``lin_path`` the
+    channels are weighted uniformly (the "baseline" variant of the LPIPS paper)."""
+
+    def __init__(self, backbone: VGGBackbone, layer_weights: list[torch.Tensor] | None = None):
+        super().__init__()
+        self.backbone = backbone
+        self.layer_weights = layer_weights
+
+    @classmethod
+    def from_files(cls, vgg_path: str | Path, lin_path: str | Path | None = None, stages=VGG16_STAGES) -> "LPIPS":
+        backbone = load_vgg16(vgg_path, stages)
+        weights = load_lpips_weights(lin_path, backbone.channels) if lin_path else None
+        return cls(backbone, weights)
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return perceptual_distance(x, y, self.backbone, self.layer_weights)
+
+
+def perceptual_from_spec(spec: str | None) -> torch.nn.Module:
+    """A per-image distance module [B, 3, H, W] x 2 -> [B] from a short spec: ``filterbank`` (default) or
+    ``lpips:VGG_PATH[,LIN_PATH]``."""
+    spec = spec or "filterbank"
+    if spec == "filterbank":
+        return _SpecDistance(FilterBankBackbone())
+    if spec.startswith("lpips:"):
+        paths = spec[len("lpips:"):].split(",")
+        return LPIPS.from_files(paths[0], paths[1] if len(paths) > 1 and paths[1] else None)
+    raise ValueError(f"unknown perceptual backbone {spec!r}: use 'filterbank' or 'lpips:VGG_PATH[,LIN_PATH]'")
+
+
+class _SpecDistance(torch.nn.Module):
+    def __init__(self, backbone: FeatureBackbone):
+        super().__init__()
+        self.backbone = backbone
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return perceptual_distance(x, y, self.backbone)

@@ -23,7 +23,7 @@ from .io.atomic import atomic_dir
 from .io.export import load_npz, save_npz, write_morph_glb
 from .io.gltf import GltfAsset
 from .io.mesh import MeshSequence, Normalization, load_mesh
-from .io.video import write_video
+from .io.video import label as _label, write_video
 
 VIEW_NAMES = ("input (front)", "right", "back", "left")
 
@@ -89,14 +89,6 @@ def load_sequence(path: Path, clip: str | None, fps: float, max_frames: int) -> 
     if sequence.num_frames > max_frames:
         raise InputError(f"{path} has {sequence.num_frames} frames, more than --max-frames {max_frames}")
     return sequence
-
-
-def _label(image: np.ndarray, text: str) -> np.ndarray:
-    from PIL import Image, ImageDraw
-
-    im = Image.fromarray((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8))
-    ImageDraw.Draw(im).text((6, 4), text, fill=(255, 255, 255))
-    return np.asarray(im)
 
 
 def main(argv: list[str]) -> int:

@@ -38,7 +38,14 @@ def progress(console, quiet: bool = False) -> Iterator[Callable[[Iterable[T], in
 
 
 def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> int:
-    """Run ``main``; a project error or a bad option becomes one line on stderr and exit code 2."""
+    """Run ``main``; a project error or a bad option becomes one line on stderr and exit code 2.
+
+    Also flushes denormal floats to zero for the process: filtered images that are mostly black produce
+    them, and they made torch's convolutions about 10x slower (0.32 s against 0.031 s per perceptual
+    distance at 128 px, measured)."""
+    import torch
+
+    torch.set_flush_denormal(True)
     try:
         return main(sys.argv[1:] if argv is None else argv) or 0
     except Mesh4DError as exc:
@@ -50,6 +57,46 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
     except MemoryError:
         print("error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
         return 2
+
+
+def field_docs(cls) -> dict[str, str]:
+    """The attribute docstrings of a dataclass (the string literal after each field), for ``--help``."""
+    import ast
+    import inspect
+    import textwrap
+
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body
+    docs = {}
+    for node, after in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def add_dataclass_options(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tuple[str, ...] = (),
+                          group: str | None = None, flags: bool = False) -> None:
+    """One ``--option`` per dataclass field: its type from the default (None: a string; booleans take
+    true/false, or with ``flags`` are ``--name/--no-name`` switches), its help from the field's docstring."""
+    as_bool = lambda text: text.lower() in ("1", "true", "yes", "on")
+    docs = field_docs(cls)
+    target = parser.add_argument_group(group) if group else parser
+    for f in cls.__dataclass_fields__.values():
+        if f.name in skip:
+            continue
+        kind = str if f.default is None else type(f.default)
+        if flags and kind is bool:
+            target.add_argument(f"--{prefix}{f.name.replace('_', '-')}", action=argparse.BooleanOptionalAction,
+                                default=f.default, dest=f"{prefix}{f.name}".replace("-", "_"),
+                                help=(docs.get(f.name, "") + " (default: %(default)s)").strip())
+            continue
+        target.add_argument(f"--{prefix}{f.name.replace('_', '-')}", type=as_bool if kind is bool else kind,
+                            default=f.default, metavar="BOOL" if kind is bool else None, dest=f"{prefix}{f.name}".replace("-", "_"),
+                            help=(docs.get(f.name, "") + " (default: %(default)s)").strip())
 
 
 class OneLineParser(argparse.ArgumentParser):

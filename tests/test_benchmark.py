@@ -55,3 +55,25 @@ def test_unknown_method_is_refused(tmp_path):
     with pytest.raises(InputError, match="unknown method"):
         B.run(["magic"], tmp_path / "x", quick=True, assets_dir=None, quiet=True)
     assert metrics.CHAMFER_SAMPLES == 50_000
+
+
+def test_refine_method_improves_the_input_view_on_a_quick_case():
+    """The benchmark's refinement method runs on a case and its renders match the input view better than raw."""
+    from feedforward.metrics import silhouette_iou
+    from render.camera import default_camera
+    from render.renderer import RenderConfig, Renderer
+
+    name, build = B.cases(48, None, quick=True, only=["hexapod"])[0]
+    case = build()
+    raw = B.raw_method(case)
+    refined = B.refine_method({"iters": 30, "size": 48, "nodes": 32, "curriculum": 0.0})(case)
+    assert refined.shape == raw.shape and np.array_equal(refined[0], case.gt.vertices[0])
+    renderer = Renderer(case.gt.faces, case.gt.colors, RenderConfig(spp=4))
+    cam = default_camera(48, 48)
+    iou = lambda v: np.mean([silhouette_iou(renderer.render_numpy(v[t], cam, seed=t)[1][0, 0], case.masks[t])
+                             for t in range(1, len(v))])
+    assert iou(refined) > iou(raw)
+    row = B.evaluate(case, refined, 48, 2000)
+    assert 0 <= row["edge_distortion"] < 1 and "stuck_traj_l2" not in row
+    with pytest.raises(InputError):
+        B.cases(48, None, quick=True, only=["no-such-case"])

@@ -226,11 +226,11 @@ def _mesh_skeleton(sk: Skeleton, resolution: int, blend: float) -> tuple[np.ndar
     grid = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
     sdf = _skeleton_sdf(grid, sk, blend)
     v, f, _ = igl.marching_cubes(sdf, grid, int(n[0]), int(n[1]), int(n[2]), 0.0)
-    v, f = _clean(v, f)
+    v, f = clean_mesh(v, f)
     return v, f
 
 
-def _clean(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def clean_mesh(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Merge duplicate vertices, drop degenerate faces and unreferenced vertices, keep the largest part."""
     import trimesh
 

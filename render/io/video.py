@@ -332,3 +332,12 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float, crf:
         finally:
             container.close()
     return count
+
+
+def label(image: np.ndarray, text: str) -> np.ndarray:
+    """A copy of ``image`` ([H, W, 3], float in [0, 1] or uint8) as uint8 with ``text`` in its top-left corner."""
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(_to_uint8(image))
+    ImageDraw.Draw(im).text((6, 4), text, fill=(255, 255, 255))
+    return np.asarray(im)

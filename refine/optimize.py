@@ -1,0 +1,374 @@
+"""Test-time refinement: corrections on top of the feed-forward frames, optimised through the renderer.
+
+Everything here lives in the reference mesh's normalised space ([-0.5, 0.5] cube), like the network. The
+correction model is :class:`refine.graph.DeformationGraph` (geodesic node weights plus per-vertex
+residuals). Each iteration renders a mini-batch of frames from every input view and minimises
+
+    w_sil * silhouette + w_perc * perceptual (+ w_pix * pixel, w_ssim * SSIM)        image terms
+  + w_arap * ARAP(rest -> frame) + w_arap_t * ARAP(frame t-1 -> t)                  rigidity ("ARAP rotation")
+  + w_vel * velocity + w_acc * acceleration + w_lap * Laplacian(correction)         smoothness
+  + w_prior * |frame - raw|^2                                                       feed-forward prior
+
+with Adam, a cosine learning-rate schedule, a curriculum that unlocks frames in order, a divergence
+guard (a non-finite loss, or a smoothed loss that keeps rising, restores the best iterate and halves the
+learning rate) and early stopping. In ``retarget`` mode (the mesh is not the object in the video) the
+image terms are off and the stage only makes the raw motion rigid and smooth.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from pathlib import Path
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from regularizers.arap import ARAPLoss, arap_energy
+from regularizers.losses import (acceleration, laplacian_smoothness, multiscale_silhouette_loss, pixel_loss, prior_deviation,
+                                 ssim_loss, uniform_laplacian, velocity)
+from regularizers.perceptual import perceptual_from_spec
+from render.camera import Camera
+from render.errors import InputError
+
+from .graph import DeformationGraph, graph_weights
+
+
+@dataclass
+class RefineConfig:
+    iters: int = 200
+    """Optimisation steps (0: no refinement)."""
+    size: int = 128
+    """Render resolution (the longer side) of the image losses."""
+    frames_per_iter: int = 4
+    """Frames rendered per step (a mini-batch)."""
+    spp: int = 2
+    """Forward samples per pixel of the refinement renders."""
+    nodes: int = 32
+    """Deformation-graph nodes (fewer: larger, more rigid parts; chosen by measurement, docs/refinement.md)."""
+    node_neighbors: int = 4
+    """Nodes driving each vertex."""
+    geodesic: bool = True
+    """Geodesic (surface) node weights; False: Euclidean (ties parts that touch at rest)."""
+    residuals: bool = True
+    """Per-vertex residuals on top of the graph."""
+    anchor: str = "rest"
+    """``rest``: the graph deforms the rest mesh, starting from node-wise rigid fits to the raw frames;
+    ``raw``: it deforms the raw frames themselves (see :class:`refine.graph.DeformationGraph`)."""
+    lr: float = 0.01
+    """Adam learning rate of node translations (normalised units)."""
+    lr_rotation: float = 0.05
+    """Adam learning rate of node rotations (radians)."""
+    lr_residual: float = 0.0002
+    """Adam learning rate of per-vertex residuals."""
+    w_silhouette: float = 1.0
+    """Weight of the silhouette loss."""
+    silhouette_kind: str = "mse"
+    """Silhouette loss: mse (of coverage) or iou (1 - soft IoU)."""
+    silhouette_blur: str = "0,2,6"
+    """Gaussian blur sigmas (pixels at --size, comma-separated) of the multi-scale silhouette loss."""
+    w_perceptual: float = 0.05
+    """Weight of the perceptual (LPIPS-form) distance to the input frames."""
+    perceptual: str = "filterbank"
+    """Perceptual backbone: ``filterbank`` (offline default) or ``lpips:VGG_PATH[,LIN_PATH]``."""
+    w_pixel: float = 0.0
+    """Weight of the L1 pixel loss."""
+    w_ssim: float = 0.0
+    """Weight of the SSIM loss (kornia, (1 - SSIM) / 2)."""
+    w_arap: float = 0.1
+    """Weight of ARAP against the rest pose (cotangent weights, Procrustes rotations)."""
+    w_arap_temporal: float = 0.0
+    """Weight of ARAP between consecutive frames."""
+    w_velocity: float = 0.0
+    """Weight of the squared vertex velocity."""
+    w_acceleration: float = 0.5
+    """Weight of the squared vertex acceleration."""
+    w_laplacian: float = 1.0
+    """Weight of the Laplacian smoothness of the correction (refined - raw)."""
+    w_prior: float = 0.0
+    """Weight of the squared distance to the feed-forward (raw) frames."""
+    curriculum: float = 0.3
+    """Fraction of the iterations over which frames are unlocked in order (0: all from the start)."""
+    check_every: int = 10
+    """Iterations between guard/early-stopping checks."""
+    divergence_patience: int = 4
+    """Checks of a rising smoothed loss before the guard restores the best iterate."""
+    early_stop_patience: int = 0
+    """Checks without improvement before stopping early (0: never)."""
+    refine_frame0: bool = False
+    """Also correct frame 0 (off: frame 0 stays the reference mesh, the output contract)."""
+    mode: str = "reconstruct"
+    """``reconstruct`` (the mesh is the object in the video) or ``retarget`` (no image terms)."""
+    seed: int = 0
+    variant: str | None = None
+    """Mitsuba variant override."""
+
+    def __post_init__(self):
+        if self.iters < 0 or self.iters > 100_000:
+            raise InputError(f"iters must lie in [0, 100000], got {self.iters}")
+        if not 16 <= self.size <= 1024:
+            raise InputError(f"refinement size must lie in [16, 1024], got {self.size}")
+        if self.frames_per_iter < 1 or self.spp < 1 or self.nodes < 1 or self.node_neighbors < 1:
+            raise InputError("frames_per_iter, spp, nodes and node_neighbors must be >= 1")
+        if self.mode not in ("reconstruct", "retarget"):
+            raise InputError(f"mode must be 'reconstruct' or 'retarget', got {self.mode!r}")
+        try:
+            sigmas = [float(x) for x in str(self.silhouette_blur).split(",") if x.strip()]
+        except ValueError:
+            raise InputError(f"silhouette_blur must be comma-separated numbers, got {self.silhouette_blur!r}") from None
+        if not sigmas or any(not (0 <= x <= 64) for x in sigmas):
+            raise InputError(f"silhouette_blur sigmas must lie in [0, 64], got {self.silhouette_blur!r}")
+        spec = str(self.perceptual)
+        if spec != "filterbank" and not spec.startswith("lpips:"):
+            raise InputError(f"perceptual must be 'filterbank' or 'lpips:VGG_PATH[,LIN_PATH]', got {spec!r}")
+        if spec.startswith("lpips:"):
+            for path in filter(None, spec[len("lpips:"):].split(",")):
+                if not Path(path).is_file():
+                    raise InputError(f"perceptual weights not found: {path}")
+        if self.silhouette_kind not in ("mse", "iou"):
+            raise InputError(f"silhouette_kind must be 'mse' or 'iou', got {self.silhouette_kind!r}")
+        for name, value in asdict(self).items():
+            if name.startswith(("w_", "lr")) and not (math.isfinite(value) and value >= 0):
+                raise InputError(f"{name} must be finite and >= 0, got {value}")
+
+
+@dataclass
+class View:
+    """One input view: a camera in the normalised space and its frames [T, H, W, 3] / masks [T, H, W] in [0, 1]."""
+
+    camera: Camera
+    frames: np.ndarray
+    masks: np.ndarray
+
+
+@dataclass
+class RefineResult:
+    vertices: np.ndarray
+    """[T, V, 3] refined frames (normalised space)."""
+    history: list[dict] = field(default_factory=list)
+    """Per iteration: the loss terms and the total."""
+    best_iter: int = 0
+    restores: int = 0
+    stopped: str = "iterations"
+    seconds: float = 0.0
+
+
+def _resize(images: np.ndarray, width: int, height: int) -> np.ndarray:
+    """[T, H, W, C] or [T, H, W] float -> resized with area averaging (torch)."""
+    x = torch.as_tensor(np.asarray(images, np.float32))
+    squeeze = x.ndim == 3
+    if squeeze:
+        x = x[..., None]
+    if x.shape[1:3] != (height, width):
+        x = torch.nn.functional.interpolate(x.permute(0, 3, 1, 2), size=(height, width), mode="area").permute(0, 2, 3, 1)
+    return (x[..., 0] if squeeze else x).contiguous().numpy()
+
+
+class Refiner:
+    """Refines raw frames of one mesh against one or more views. See the module docstring."""
+
+    def __init__(self, rest: np.ndarray, faces: np.ndarray, colors: np.ndarray, config: RefineConfig | None = None):
+        self.config = config or RefineConfig()
+        self.rest = np.asarray(rest, np.float32)
+        self.faces = np.asarray(faces, np.int32)
+        self.colors = np.asarray(colors, np.float32)
+        self.arap = ARAPLoss(self.rest, self.faces)
+        self.laplacian = uniform_laplacian(self.faces, len(self.rest))
+        self.weights = graph_weights(self.rest, self.faces, self.config.nodes, self.config.node_neighbors,
+                                     geodesic=self.config.geodesic)
+        self._renderer = None
+        self._perceptual = None
+        self._sigmas = [float(x) for x in self.config.silhouette_blur.split(",") if x.strip()]
+
+    @property
+    def renderer(self):
+        if self._renderer is None:
+            from render.renderer import RenderConfig, Renderer
+
+            self._renderer = Renderer(self.faces, self.colors, RenderConfig(spp=self.config.spp, seed=self.config.seed,
+                                                                            variant=self.config.variant))
+        return self._renderer
+
+    def _targets(self, views: list[View], num_frames: int):
+        """Cameras resized to the refinement size (aspect kept) and targets as torch tensors."""
+        out = []
+        for view in views:
+            if len(view.frames) != num_frames or len(view.masks) != num_frames:
+                raise InputError(f"a view has {len(view.frames)} frames, the raw sequence {num_frames}")
+            scale = self.config.size / max(view.camera.width, view.camera.height)
+            w = max(8, int(round(view.camera.width * scale)))
+            h = max(8, int(round(view.camera.height * scale)))
+            out.append((view.camera.resized(w, h), torch.as_tensor(_resize(view.frames, w, h)),
+                        torch.as_tensor(_resize(view.masks, w, h))))
+        sizes = {(c.width, c.height) for c, _, _ in out}
+        if len(sizes) > 1:
+            raise InputError(f"input views must share an aspect ratio, got sizes {sorted(sizes)}")
+        return out
+
+    def refine(self, raw: np.ndarray, views: list[View], callback: Callable[[int, dict], None] | None = None) -> RefineResult:
+        """Shape: raw [T, V, 3] (normalised space) -> :class:`RefineResult`."""
+        cfg = self.config
+        raw = np.asarray(raw, np.float32)
+        if raw.ndim != 3 or raw.shape[1:] != self.rest.shape:
+            raise InputError(f"raw frames must have shape [T, {len(self.rest)}, 3], got {raw.shape}")
+        if not np.isfinite(raw).all():
+            raise InputError("raw frames contain NaN or infinite values")
+        start = time.perf_counter()
+        num_frames = len(raw)
+        trainable = np.arange(num_frames) if cfg.refine_frame0 else np.arange(1, num_frames)
+        if cfg.iters == 0 or len(trainable) == 0:
+            return RefineResult(raw.copy(), stopped="nothing to refine" if cfg.iters else "iterations")
+        image_terms = cfg.mode == "reconstruct" and bool(views)
+        targets = self._targets(views, num_frames) if image_terms else []
+        if image_terms and (cfg.w_perceptual > 0) and self._perceptual is None:
+            try:
+                self._perceptual = perceptual_from_spec(cfg.perceptual).eval()
+            except (OSError, ValueError, RuntimeError) as exc:
+                raise InputError(f"cannot load the perceptual backbone {cfg.perceptual!r}: {exc}") from None
+
+        torch.manual_seed(cfg.seed)
+        rng = np.random.default_rng(cfg.seed)
+        model = DeformationGraph(self.weights, num_frames, len(self.rest), cfg.residuals, cfg.anchor, self.rest, raw)
+        raw_t = torch.as_tensor(raw)
+        groups = [{"params": [model.translation], "lr": cfg.lr}, {"params": [model.rotation], "lr": cfg.lr_rotation}]
+        if model.residual is not None:
+            groups.append({"params": [model.residual], "lr": cfg.lr_residual})
+        optimizer = torch.optim.Adam(groups)
+        base_lrs = [g["lr"] for g in groups]
+        lr_scale = 1.0
+
+        history: list[dict] = []
+        best = (math.inf, 0, copy.deepcopy(model.state_dict()))
+        ema, rising, restores, stall = None, 0, 0, 0
+        stopped = "iterations"
+        for it in range(cfg.iters):
+            # cosine schedule (to 10%), times the guard's reductions
+            cos = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / max(1, cfg.iters)))
+            for g, base in zip(optimizer.param_groups, base_lrs):
+                g["lr"] = base * cos * lr_scale
+            unlocked = trainable
+            if cfg.curriculum > 0:
+                frac = min(1.0, (it + 1) / max(1.0, cfg.curriculum * cfg.iters))
+                unlocked = trainable[:max(min(cfg.frames_per_iter, len(trainable)), int(math.ceil(frac * len(trainable))))]
+            batch = np.sort(rng.choice(unlocked, size=min(cfg.frames_per_iter, len(unlocked)), replace=False))
+            terms = self._loss_terms(model, raw_t, batch, targets, num_frames)
+            total = sum(terms[k] * w for k, w in self._weights().items() if k in terms)
+            record = {k: float(v.detach()) for k, v in terms.items()}
+            record["total"] = float(total.detach()) if torch.is_tensor(total) else float(total)
+            optimizer.zero_grad(set_to_none=True)
+            finite = math.isfinite(record["total"])
+            if finite:
+                total.backward()
+                finite = all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+            if not finite:
+                model.load_state_dict(best[2])
+                lr_scale *= 0.5
+                restores += 1
+                record["event"] = "non-finite loss: restored best iterate"
+                history.append(record)
+                if restores > 5:
+                    stopped = "diverged"
+                    break
+                continue
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            history.append(record)
+            if callback is not None:
+                callback(it, record)
+            ema = record["total"] if ema is None else 0.8 * ema + 0.2 * record["total"]
+            if (it + 1) % cfg.check_every == 0:
+                # only a fully unlocked curriculum gives comparable losses
+                comparable = len(unlocked) == len(trainable)
+                if comparable and ema < best[0] * (1 - 1e-3):
+                    best, rising, stall = (ema, it, copy.deepcopy(model.state_dict())), 0, 0
+                elif comparable:
+                    stall += 1
+                    rising = rising + 1 if ema > best[0] * 1.05 else 0
+                    if rising >= cfg.divergence_patience:
+                        model.load_state_dict(best[2])
+                        lr_scale *= 0.5
+                        restores += 1
+                        rising = 0
+                        history[-1]["event"] = "loss kept rising: restored best iterate"
+                    if cfg.early_stop_patience and stall >= cfg.early_stop_patience:
+                        stopped = "early stop"
+                        break
+        if math.isfinite(best[0]) and ema is not None and ema > best[0] * 1.05:
+            model.load_state_dict(best[2])  # end on the best checked iterate when the last one is clearly worse
+        if stopped == "diverged" and not math.isfinite(best[0]):
+            # no finite iterate was ever checked: give the raw frames back untouched
+            return RefineResult(raw.copy(), history, 0, restores, stopped, time.perf_counter() - start)
+        with torch.no_grad():
+            out = raw.copy()
+            for chunk in np.array_split(trainable, max(1, len(trainable) // 16)):
+                ids = torch.as_tensor(chunk)
+                out[chunk] = model(raw_t[ids], ids).numpy()
+        return RefineResult(out, history, best[1], restores, stopped, time.perf_counter() - start)
+
+    def _weights(self) -> dict[str, float]:
+        c = self.config
+        return {"silhouette": c.w_silhouette, "perceptual": c.w_perceptual, "pixel": c.w_pixel, "ssim": c.w_ssim,
+                "arap": c.w_arap, "arap_temporal": c.w_arap_temporal, "velocity": c.w_velocity,
+                "acceleration": c.w_acceleration, "laplacian": c.w_laplacian, "prior": c.w_prior}
+
+    def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int):
+        cfg = self.config
+        # the batch plus its temporal neighbours (for velocity/acceleration); frame 0 is fixed unless refined
+        ids = np.unique(np.clip(np.concatenate([batch - 1, batch, batch + 1]), 0, num_frames - 1))
+        ids_t = torch.as_tensor(ids)
+        frames = model(raw[ids_t], ids_t)
+        if not cfg.refine_frame0 and ids[0] == 0:
+            frames = torch.cat([raw[:1], frames[1:]])
+        where = {int(f): i for i, f in enumerate(ids)}
+        b = torch.as_tensor([where[int(f)] for f in batch])
+        current = frames[b]
+        terms = {}
+        w = self._weights()
+        if targets:
+            sil, perc, pix, ssim = [], [], [], []
+            for camera, rgb_target, mask_target in targets:
+                out = self.renderer.render(current, [camera])
+                rgb, alpha = out.rgb[:, 0], out.alpha[:, 0]
+                bt = torch.as_tensor(batch)
+                sil.append(multiscale_silhouette_loss(alpha, mask_target[bt], self._sigmas, cfg.silhouette_kind))
+                if w["perceptual"] > 0:
+                    perc.append(self._perceptual(rgb.permute(0, 3, 1, 2), rgb_target[bt].permute(0, 3, 1, 2)).mean())
+                if w["pixel"] > 0:
+                    pix.append(pixel_loss(rgb, rgb_target[bt]))
+                if w["ssim"] > 0:
+                    ssim.append(ssim_loss(rgb, rgb_target[bt]))
+            terms["silhouette"] = torch.stack(sil).mean()
+            for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim)):
+                if values:
+                    terms[name] = torch.stack(values).mean()
+        if w["arap"] > 0:
+            terms["arap"] = arap_energy(self.arap.rest, current, self.arap.graph).mean()
+        if w["arap_temporal"] > 0 and len(ids) > 1:
+            terms["arap_temporal"] = arap_energy(frames[:-1].detach(), frames[1:], self.arap.graph).mean()
+        if w["velocity"] > 0:
+            terms["velocity"] = _windowed(velocity, frames, ids, batch, 1)
+        if w["acceleration"] > 0:
+            terms["acceleration"] = _windowed(acceleration, frames, ids, batch, 2)
+        if w["laplacian"] > 0:
+            terms["laplacian"] = laplacian_smoothness(current - raw[torch.as_tensor(batch)], self.laplacian)
+        if w["prior"] > 0:
+            terms["prior"] = prior_deviation(current, raw[torch.as_tensor(batch)])
+        return terms
+
+
+def _windowed(fn, frames: torch.Tensor, ids: np.ndarray, batch: np.ndarray, order: int) -> torch.Tensor:
+    """A temporal term on each batch frame's window (f - 1, f, f + 1) of the evaluated frames ``ids``
+    (sorted frame numbers), averaged over the batch."""
+    values = []
+    pos = {int(f): i for i, f in enumerate(ids)}
+    for f in batch:
+        window = [f - 1, f, f + 1]
+        window = [x for x in window if x in pos]
+        if len(window) > order:
+            values.append(fn(frames[torch.as_tensor([pos[x] for x in window])]))
+    if not values:
+        return frames.sum() * 0
+    return torch.stack(values).mean()

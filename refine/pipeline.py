@@ -1,0 +1,470 @@
+"""The end-to-end job behind the ``refine`` command, as a Python API.
+
+    from refine.pipeline import CommandConfig, run
+    from refine.optimize import RefineConfig
+    report = run(["clip.mp4"], "mesh.glb", CommandConfig(out="out/clip"), RefineConfig(iters=200))
+
+Stages: decode the video(s) -> load and normalise the mesh -> (optional) align the mesh to frame 0 ->
+feed-forward prediction (raw) -> refinement through the renderer (refined; skipped with ``iters=0``) ->
+exports (npz, morph-target glb, optional OBJ sequence and PC2 cache), compare.mp4, report.json/md. All
+outputs are in the input mesh's coordinates and vertex order, and OUT is written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from render.camera import Camera, default_camera, load_cameras, orthogonal_views
+from render.console import make_console, progress
+from render.errors import CameraError, InputError, OutputError, VideoError
+from render.io.atomic import atomic_dir
+from render.io.export import save_npz, write_morph_glb
+from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh
+from render.io.video import iter_frames, label as _label, write_video
+
+from .align import Similarity, align_to_frame0, frame0_iou
+from .optimize import RefineConfig, Refiner, View, _resize
+
+DEFAULT_SIZE = 256
+
+
+@dataclass
+class CommandConfig:
+    out: str = "out/refine"
+    """Output folder (written atomically; an existing one is kept unless --overwrite)."""
+    camera: str | None = None
+    """Camera JSON in the input mesh's coordinates: one camera, or a list with one video per camera."""
+    fps: float = 0.0
+    """Resample the video(s) to this frame rate (0: keep every source frame)."""
+    max_frames: int = 1000
+    """Refuse videos with more frames than this."""
+    decode_size: int = DEFAULT_SIZE
+    """Frame size (pixels, square) for the default camera; with --camera, the camera's size is used."""
+    checkpoint: str | None = None
+    """Network checkpoint (.safetensors; default: the shipped one)."""
+    align: str = "auto"
+    """Similarity alignment of the mesh to frame 0: auto (when the frame-0 IoU is below --align-iou), on, off."""
+    align_iou: float = 0.6
+    """Frame-0 silhouette IoU below which --align auto aligns."""
+    masks: str = "auto"
+    """Foreground masks: video (the alpha channel, else the non-black pixels), estimate (background model + GrabCut, for real footage; crops around the object when no --camera is given), auto (estimate when the frame border is not black)."""
+    mesh_generator: str | None = None
+    """Without --mesh: an external image-to-3D generator, a command with {image} and {output} or python:module:function (default: silhouette inflation of frame 0)."""
+    export_obj: bool = False
+    """Also write an OBJ sequence (obj/frame_NNNN.obj)."""
+    export_pc2: bool = False
+    """Also write PC2 point caches (raw.pc2, refined.pc2) for Blender's Mesh Cache modifier."""
+    compare_video: bool = True
+    """Write compare.mp4."""
+    max_memory_gb: float = 8.0
+    """Refuse jobs whose estimated peak memory exceeds this."""
+    overwrite: bool = False
+    """Replace an existing output folder."""
+    quiet: bool = False
+    """No progress bars or messages."""
+
+    def __post_init__(self):
+        if self.align not in ("auto", "on", "off"):
+            raise InputError(f"--align must be auto, on or off, got {self.align!r}")
+        if not (self.fps == 0 or (math.isfinite(self.fps) and 0 < self.fps <= 240)):
+            raise InputError(f"--fps must be 0 or lie in (0, 240], got {self.fps}")
+        if not 1 <= self.max_frames <= 100_000:
+            raise InputError(f"--max-frames must lie in [1, 100000], got {self.max_frames}")
+        if not 16 <= self.decode_size <= 2048:
+            raise InputError(f"--decode-size must lie in [16, 2048], got {self.decode_size}")
+        if self.masks not in ("auto", "video", "estimate"):
+            raise InputError(f"--masks must be auto, video or estimate, got {self.masks!r}")
+        if not 0 <= self.align_iou <= 1:
+            raise InputError(f"--align-iou must lie in [0, 1], got {self.align_iou}")
+        if not (math.isfinite(self.max_memory_gb) and self.max_memory_gb > 0):
+            raise InputError(f"--max-memory-gb must be positive, got {self.max_memory_gb}")
+
+
+def estimate_memory_gb(frames: int, vertices: int, size: int, refine_size: int, iters: int) -> float:
+    """Peak resident memory of a job, from measured figures: about 0.6 GB of libraries and renderer, the
+    network (about 2.8 GB per 256-frame window at the shipped width, measured 3.2 GB at 300 frames),
+    per-frame vertex arrays (raw, refined, mesh-coordinate copies, and with refinement the residuals,
+    their gradients and Adam's two moments: about 14 copies of [T, V, 3] float32) and the decoded frames."""
+    window = min(frames, 256)
+    per_vertex_frame = 12 * (14 if iters > 0 else 6)
+    video = frames * (size * size * 4 + refine_size * refine_size * 16)
+    return (0.6e9 + 2.8e9 * window / 256 * min(1.0, vertices / 4096 + 0.1) + frames * vertices * per_vertex_frame
+            + video) / 1e9
+
+
+def _decode(path: Path, size: tuple[int, int], fps: float, max_frames: int, track,
+            allow_empty: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """Stream-decode one video into uint8 frames [T, H, W, 3] and masks [T, H, W]."""
+    from render.io.video import probe_video
+
+    info = probe_video(path, fps or None)
+    total = min(info.num_frames or max_frames, max_frames) if not fps else None
+    frames, masks = [], []
+    for frame in track(iter_frames(path, size=size, fps=fps or None, max_frames=max_frames + 1,
+                                   require_foreground=not allow_empty), total,
+                       f"decoding {path.name}"):
+        if frame.index >= max_frames:
+            raise VideoError(f"{path} has more than --max-frames {max_frames} frames")
+        frames.append((np.clip(frame.rgb, 0, 1) * 255 + 0.5).astype(np.uint8))
+        masks.append((np.clip(frame.mask, 0, 1) * 255 + 0.5).astype(np.uint8))
+    return np.stack(frames), np.stack(masks), float(fps or info.fps)
+
+
+def _as_float(images: np.ndarray) -> np.ndarray:
+    return images.astype(np.float32) / 255.0
+
+
+def _resized_float(images: np.ndarray, width: int, height: int, chunk: int = 64) -> np.ndarray:
+    """uint8 [T, H, W(, 3)] -> float32 in [0, 1] at (width, height), in chunks (long videos)."""
+    return np.concatenate([_resize(_as_float(images[i:i + chunk]), width, height) for i in range(0, len(images), chunk)])
+
+
+def write_pc2(path: Path, vertices: np.ndarray, fps: float) -> None:
+    """A PC2 point cache (Blender's Mesh Cache modifier): the 32-byte header ``POINTCACHE2\\0``, version 1,
+    point count, start frame, sampling interval, sample count; then float32 xyz per point per sample."""
+    t, v, _ = vertices.shape
+    header = b"POINTCACHE2\0" + np.array([1, v], "<i4").tobytes() + np.array([0.0, 1.0], "<f4").tobytes() \
+        + np.array([t], "<i4").tobytes()
+    path.write_bytes(header + np.ascontiguousarray(vertices, "<f4").tobytes())
+
+
+def read_pc2(path: Path) -> np.ndarray:
+    data = Path(path).read_bytes()
+    if data[:12] != b"POINTCACHE2\0":
+        raise InputError(f"{path} is not a PC2 file")
+    v = int(np.frombuffer(data[16:20], "<i4")[0])
+    t = int(np.frombuffer(data[28:32], "<i4")[0])
+    return np.frombuffer(data[32:], "<f4").reshape(t, v, 3)
+
+
+def image_metrics(renderer, vertices: np.ndarray, views: list[View], seed: int = 0) -> dict:
+    """What a user can judge without ground truth: input-view silhouette IoU and perceptual distance,
+    averaged over frames and views (normalised-space vertices [T, V, 3])."""
+    from feedforward.metrics import perceptual, silhouette_iou
+
+    ious, percs = [], []
+    for view in views:
+        for t in range(len(vertices)):
+            rgb, alpha = renderer.render_numpy(vertices[t], view.camera, seed=seed + t)
+            ious.append(silhouette_iou(alpha[0, 0], view.masks[t]))
+            percs.append(perceptual(rgb[0, 0], view.frames[t]))
+    return {"input_iou": float(np.mean(ious)), "input_perceptual": float(np.mean(percs))}
+
+
+def _loss_plot(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    keys = [k for k in history[0] if k != "event"] if history else []
+    for key in keys:
+        values = np.array([h.get(key, np.nan) for h in history], float)
+        ax.plot(values, label=key, lw=2 if key == "total" else 1)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_title("refinement loss terms (unweighted) and weighted total", fontsize=9)
+    ax.legend(fontsize=6, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _report_md(report: dict) -> str:
+    mesh_name = Path(report["inputs"]["mesh"]).name if report["inputs"]["mesh"] else f"a mesh {report['inputs']['mesh_source']} from frame 0"
+    lines = [f"# refine report: {Path(report['inputs']['videos'][0]).name} + {mesh_name}", "",
+             f"{report['frames']} frames, {report['vertices']:,} vertices, {report['fps']:g} fps; "
+             f"{report['refine']['iters']} refinement iterations ({report['refinement'].get('stopped', 'skipped')}).", "",
+             "| output | input-view silhouette IoU (higher is better) | input-view perceptual distance (lower is better) |",
+             "|---|---|---|"]
+    for name, m in report["metrics"].items():
+        lines.append(f"| {name} | {m['input_iou']:.4f} | {m['input_perceptual']:.4f} |")
+    lines += ["", "| stage | seconds |", "|---|---|"]
+    lines += [f"| {k.removesuffix('_s')} | {v:.1f} |" for k, v in report["timings"].items()]
+    if report.get("alignment", {}).get("applied"):
+        a = report["alignment"]
+        lines += ["", f"The mesh was aligned to frame 0 (IoU {a['iou_before']:.3f} -> {a['iou_after']:.3f})."]
+    if report["refinement"].get("history_len"):
+        lines += ["", "![loss curve](loss.png)"]
+    lines += ["", "These metrics compare renders with the input video only; they say nothing about the views the "
+              "video never showed (see compare.mp4)."]
+    return "\n".join(lines) + "\n"
+
+
+@dataclass
+class Inputs:
+    mesh: Mesh
+    views: list[tuple[Camera | None, np.ndarray, np.ndarray]] = field(default_factory=list)
+    """(camera in mesh coordinates or None for the default, uint8 frames, uint8 masks) per video."""
+    fps: float = 30.0
+    mesh_source: str = "file"
+    masks: list[dict] = field(default_factory=list)
+    """Per video: how its masks were made (and the crop, warnings)."""
+
+
+def _black_background(frames: np.ndarray, threshold: int = 10) -> bool:
+    """Whether the frames' borders are (mostly) black, as the product expects of rendered or matted input."""
+    ring = np.concatenate([frames[:, :2].reshape(-1, 3), frames[:, -2:].reshape(-1, 3),
+                           frames[:, :, :2].reshape(-1, 3), frames[:, :, -2:].reshape(-1, 3)])
+    return float((ring.max(axis=1) > threshold).mean()) < 0.2
+
+
+def _prepare_masks(frames: np.ndarray, masks: np.ndarray, mode: str, crop_size: int | None, console):
+    """Estimated masks (background model + GrabCut) and, without a camera, the crop the network expects."""
+    from .masks import crop_to_object, estimate_masks
+
+    if mode == "video" or (mode == "auto" and _black_background(frames)):
+        return frames, masks, {"source": "video"}
+    result = estimate_masks(frames)
+    for warning in result.warnings[:3]:
+        console.print(f"warning: {warning}")
+    if len(result.warnings) > 3:
+        console.print(f"warning: {len(result.warnings) - 3} more frames have suspicious masks")
+    rgb = _as_float(frames) * result.masks[..., None]
+    info = {"source": "estimated", "warnings": result.warnings, "background_model": sorted(set(result.model))}
+    m = result.masks
+    if crop_size is not None:
+        rgb, m, crop = crop_to_object(rgb, m, crop_size)
+        info["crop"] = crop.to_dict()
+    to8 = lambda a: (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)
+    return to8(rgb), to8(m), info
+
+
+def load_inputs(videos: list[str], mesh_path: str | None, config: CommandConfig, track, console=None) -> Inputs:
+    console = console or make_console(True)
+    if not videos:
+        raise InputError("give at least one video")
+    if config.camera:
+        cameras = load_cameras(config.camera)
+        if len(cameras) != len(videos):
+            raise CameraError(f"{config.camera} has {len(cameras)} camera(s) for {len(videos)} video(s); "
+                              "give one camera per video")
+    else:
+        if len(videos) > 1:
+            raise CameraError("several videos need --camera with one camera per video")
+        cameras = [None]
+    mesh = load_mesh(mesh_path) if mesh_path else None
+    views, fps, mask_info = [], None, []
+    for path, camera in zip(videos, cameras):
+        path = Path(path)
+        size = (camera.width, camera.height) if camera else (config.decode_size, config.decode_size)
+        frames, masks, rate = _decode(path, size, config.fps, config.max_frames, track, config.masks != "video")
+        frames, masks, info = _prepare_masks(frames, masks, config.masks, None if camera else config.decode_size, console)
+        if not masks[0].any():
+            raise VideoError(f"{path}: frame 0 has an empty foreground mask")
+        if views and len(frames) != len(views[0][1]):
+            raise VideoError(f"{path} has {len(frames)} frames, {videos[0]} has {len(views[0][1])}; "
+                             "multi-view videos must be synchronised")
+        fps = fps or rate
+        views.append((camera, frames, masks))
+        mask_info.append(info)
+    source = "file"
+    if mesh is None:
+        camera0, frames0, masks0 = views[0]
+        cam = camera0 or default_camera(frames0.shape[2], frames0.shape[1])
+        rgb0, mask0 = _as_float(frames0[0]), _as_float(masks0[0])
+        if config.mesh_generator:
+            from .inflate import generate_mesh
+
+            mesh, source = generate_mesh(config.mesh_generator, rgb0, mask0), "generator"
+        else:
+            from .inflate import inflate_silhouette
+
+            mesh, source = inflate_silhouette(mask0, rgb0, cam), "inflated"
+            if camera0 is None:
+                # the inflated mesh lives in the default camera's space: hand that camera on with it
+                views[0] = (cam, frames0, masks0)
+    return Inputs(mesh, views, fps, source, mask_info)
+
+
+def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None = None, refine_config: RefineConfig | None = None,
+        console=None) -> dict:
+    """Run the whole job and write ``config.out``. Returns the report (also written as report.json)."""
+    import torch
+
+    torch.set_flush_denormal(True)  # see render.console.run_cli: denormals slow the image losses ~10x
+    config = config or CommandConfig()
+    rcfg = refine_config or RefineConfig()
+    console = console or make_console(config.quiet)
+    out = Path(config.out)
+    if out.exists() and not config.overwrite:
+        raise OutputError(f"output {out} exists; pass --overwrite to replace it")
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[f"{name}_s"] = now - clock
+        clock = now
+
+    with progress(console, config.quiet) as track:
+        inputs = load_inputs(videos, mesh_path, config, track, console)
+        mesh = inputs.mesh
+        num_frames, num_vertices = len(inputs.views[0][1]), mesh.num_vertices
+        side = max(inputs.views[0][1].shape[1:3])
+        need = estimate_memory_gb(num_frames, num_vertices, side, rcfg.size, rcfg.iters)
+        if need > config.max_memory_gb:
+            raise InputError(f"this job needs about {need:.1f} GB ({num_frames} frames x {num_vertices:,} vertices), "
+                             f"more than --max-memory-gb {config.max_memory_gb:g}; use fewer frames (--fps, a "
+                             "shorter clip) or a decimated mesh")
+        lap("decode")
+
+        norm = Normalization.fit(mesh.vertices)
+        rest = norm.apply(mesh.vertices).astype(np.float32)
+        views: list[View] = []
+        for camera, frames, masks in inputs.views:
+            cam = (camera.transformed(norm.scale, -np.asarray(norm.center) * norm.scale) if camera
+                   else default_camera(frames.shape[2], frames.shape[1]))
+            scale = rcfg.size / max(cam.width, cam.height)
+            w, h = max(8, round(cam.width * scale)), max(8, round(cam.height * scale))
+            views.append(View(cam.resized(w, h), _resized_float(frames, w, h), _resized_float(masks, w, h)))
+        refiner = Refiner(rest, mesh.faces, mesh.colors, rcfg)
+        renderer = refiner.renderer
+
+        # optional first step: similarity alignment of the mesh to frame 0
+        alignment = {"mode": config.align, "applied": False}
+        similarity = Similarity()
+        if config.align != "off":
+            before = frame0_iou(renderer, rest, views[0].camera, views[0].masks[0])
+            alignment["iou_before"] = before
+            if config.align == "on" or before < config.align_iou:
+                sim, after = align_to_frame0(renderer, rest, views[0].camera, views[0].masks[0], seed=rcfg.seed)
+                alignment.update(iou_after=after, transform=sim.to_dict())
+                if after > before:
+                    similarity, alignment["applied"] = sim, True
+                    if after < config.align_iou:
+                        console.print(f"warning: frame 0 matches the mesh poorly even after alignment "
+                                      f"(silhouette IoU {after:.2f}); check the mesh, the camera and the masks")
+            lap("align")
+        aligned = similarity.apply(rest)
+
+        # feed-forward prediction (the input view: the first video)
+        from feedforward.predict import SHIPPED_CHECKPOINT, MotionPredictor
+
+        predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT)
+        predictor.seed = rcfg.seed
+        image = predictor.model.config.image_size
+        cam0, frames0, _ = inputs.views[0]
+        net_cam = views[0].camera.resized(image, image)
+        net_frames = _resized_float(frames0, image, image)
+        raw = predictor.predict_normalized(net_frames, aligned, mesh.faces, mesh.colors, net_cam, track=track)
+        lap("predict")
+
+        # refinement
+        refinement: dict = {"stopped": "skipped (--iters 0)"}
+        refined = None
+        if rcfg.iters > 0:
+            bar = track(range(rcfg.iters), rcfg.iters, "refining")
+            steps = iter(bar)
+            result = refiner.refine(raw, views, callback=lambda it, rec: next(steps, None))
+            for _ in steps:  # finish the bar when refinement stopped early
+                pass
+            refined = result.vertices
+            refinement = {"stopped": result.stopped, "best_iter": result.best_iter, "restores": result.restores,
+                          "seconds": result.seconds, "history_len": len(result.history), "history": result.history}
+        lap("refine")
+
+        metric_views = views
+        metrics = {"raw": image_metrics(renderer, raw, metric_views, rcfg.seed)}
+        if refined is not None:
+            metrics["refined"] = image_metrics(renderer, refined, metric_views, rcfg.seed)
+        lap("metrics")
+
+        def to_mesh(vertices: np.ndarray) -> np.ndarray:
+            v = norm.invert(similarity.invert(vertices)).astype(np.float32)
+            v[0] = mesh.vertices  # frame 0 is the reference mesh (the output contract)
+            return v
+
+        sequences = {"raw": MeshSequence(to_mesh(raw), mesh.faces, inputs.fps, mesh.colors, name="raw")}
+        if refined is not None:
+            sequences["refined"] = MeshSequence(to_mesh(refined), mesh.faces, inputs.fps, mesh.colors, name="refined")
+
+        report = {
+            "inputs": {"videos": [str(v) for v in videos], "mesh": str(mesh_path) if mesh_path else None,
+                       "camera": config.camera, "mesh_source": inputs.mesh_source, "masks": inputs.masks},
+            "command": asdict(config), "refine": asdict(rcfg),
+            "frames": num_frames, "vertices": num_vertices, "faces": int(len(mesh.faces)), "fps": inputs.fps,
+            "normalization": asdict(norm), "alignment": alignment,
+            "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
+            "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "metrics": metrics,
+            "refinement": refinement, "timings": timings, "memory_estimate_gb": need,
+            "environment": {"python": platform.python_version(), "variant": renderer.mi.variant(),
+                            "cpus": os.cpu_count()},
+        }
+        with atomic_dir(out, overwrite=config.overwrite) as tmp:
+            if inputs.mesh_source != "file":
+                _write_reference(tmp / "reference.ply", mesh)
+            steps = ["npz", "glb"] + (["obj"] if config.export_obj else []) + (["pc2"] if config.export_pc2 else []) \
+                + (["compare.mp4"] if config.compare_video else []) + ["report"]
+            for step in track(steps, len(steps), "exporting"):
+                if step == "npz":
+                    for name, seq in sequences.items():
+                        save_npz(tmp / f"{name}.npz", seq)
+                elif step == "glb":
+                    for name, seq in sequences.items():
+                        write_morph_glb(tmp / f"{name}.glb", seq)
+                elif step == "obj":
+                    _write_obj_sequence(tmp / "obj", sequences.get("refined", sequences["raw"]))
+                elif step == "pc2":
+                    for name, seq in sequences.items():
+                        write_pc2(tmp / f"{name}.pc2", seq.vertices, seq.fps)
+                elif step == "compare.mp4":
+                    _compare_video(tmp / "compare.mp4", renderer, inputs, views[0].camera, raw, refined, side)
+                else:
+                    lap("export")
+                    report["timings"]["total_s"] = sum(v for k, v in timings.items() if k != "total_s")
+                    if refinement.get("history_len"):
+                        _loss_plot(refinement["history"], tmp / "loss.png")
+                    (tmp / "report.json").write_text(json.dumps(report, indent=1, default=float))
+                    (tmp / "report.md").write_text(_report_md(report))
+    return report
+
+
+def _write_reference(path: Path, mesh: Mesh) -> None:
+    """The reference mesh made from frame 0 (inflated or generated), with its vertex colours."""
+    import trimesh
+
+    colors = (np.clip(mesh.colors, 0, 1) * 255 + 0.5).astype(np.uint8)
+    trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colors, process=False).export(path)
+
+
+def _write_obj_sequence(folder: Path, sequence: MeshSequence) -> None:
+    import trimesh
+
+    folder.mkdir()
+    for t, v in enumerate(sequence.vertices):
+        trimesh.Trimesh(v, sequence.faces, process=False).export(folder / f"frame_{t:04d}.obj")
+
+
+def _compare_video(path: Path, renderer, inputs: Inputs, camera: Camera, raw: np.ndarray, refined: np.ndarray | None,
+                   side: int) -> None:
+    """input | raw | refined | raw and refined from a view the input never showed (+90 degrees)."""
+    size = min(side, DEFAULT_SIZE)
+    scale = size / max(camera.width, camera.height)
+    cam = camera.resized(max(8, round(camera.width * scale)), max(8, round(camera.height * scale)))
+    unseen = orthogonal_views(cam)[1]
+    _, frames, _ = inputs.views[0]
+
+    def panels(t: int):
+        row = [_label(_resize(_as_float(frames[t:t + 1]), cam.width, cam.height)[0], "input")]
+        rgb, _ = renderer.render_numpy(raw[t], [cam, unseen], seed=t)
+        row.append(_label(rgb[0, 0], "raw"))
+        if refined is not None:
+            rgb2, _ = renderer.render_numpy(refined[t], [cam, unseen], seed=t)
+            row.append(_label(rgb2[0, 0], "refined"))
+        row.append(_label(rgb[0, 1], "raw, unseen view"))
+        if refined is not None:
+            row.append(_label(rgb2[0, 1], "refined, unseen view"))
+        return np.concatenate(row, axis=1)
+
+    write_video(path, (panels(t) for t in range(len(raw))), inputs.fps)

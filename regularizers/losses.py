@@ -1,0 +1,100 @@
+"""Image losses and smoothness regularisers of the refinement (pure torch; kornia for SSIM).
+
+Shapes: images [B, H, W, 3] or masks [B, H, W] in [0, 1]; vertex sequences [T, V, 3].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+
+def silhouette_loss(alpha: torch.Tensor, target: torch.Tensor, kind: str = "mse") -> torch.Tensor:
+    """``mse``: mean squared coverage difference; ``iou``: 1 - soft IoU (sum ab / sum (a + b - ab)) per image,
+    averaged."""
+    if alpha.shape != target.shape:
+        raise ValueError(f"silhouette shapes differ: {tuple(alpha.shape)} and {tuple(target.shape)}")
+    if kind == "mse":
+        return ((alpha - target) ** 2).mean()
+    if kind == "iou":
+        dims = tuple(range(1, alpha.ndim))
+        inter = (alpha * target).sum(dims)
+        union = (alpha + target - alpha * target).sum(dims).clamp_min(1e-6)
+        return (1 - inter / union).mean()
+    raise ValueError(f"unknown silhouette loss {kind!r}")
+
+
+def multiscale_silhouette_loss(alpha: torch.Tensor, target: torch.Tensor, sigmas=(0.0, 2.0, 6.0),
+                               kind: str = "mse") -> torch.Tensor:
+    """:func:`silhouette_loss` averaged over Gaussian-blurred copies of both masks (``sigmas`` in pixels;
+    0 is the sharp mask). Blurring widens the basin: a part that is several pixels away from where the
+    video shows it still gets a gradient towards it, which a sharp mask gives only where they overlap."""
+    import kornia
+
+    total = alpha.new_zeros(())
+    for sigma in sigmas:
+        if sigma <= 0:
+            total = total + silhouette_loss(alpha, target, kind)
+            continue
+        k = 2 * int(math.ceil(3 * sigma)) + 1
+        blur = lambda m: kornia.filters.gaussian_blur2d(m[:, None], (k, k), (sigma, sigma), border_type="constant")[:, 0]
+        total = total + silhouette_loss(blur(alpha), blur(target), kind)
+    return total / max(1, len(sigmas))
+
+
+def pixel_loss(rgb: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> torch.Tensor:
+    if kind == "l1":
+        return (rgb - target).abs().mean()
+    if kind == "l2":
+        return ((rgb - target) ** 2).mean()
+    raise ValueError(f"unknown pixel loss {kind!r}")
+
+
+def ssim_loss(rgb: torch.Tensor, target: torch.Tensor, window: int = 7) -> torch.Tensor:
+    """(1 - SSIM) / 2, kornia's SSIM with a ``window`` Gaussian window, images [B, H, W, 3]."""
+    import kornia
+
+    x, y = rgb.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2)
+    return kornia.losses.ssim_loss(x, y, window_size=window)
+
+
+def velocity(vertices: torch.Tensor) -> torch.Tensor:
+    """Mean squared first difference over time. Shape: [T, V, 3] -> scalar (0 for T < 2)."""
+    if vertices.shape[0] < 2:
+        return vertices.sum() * 0
+    return ((vertices[1:] - vertices[:-1]) ** 2).sum(-1).mean()
+
+
+def acceleration(vertices: torch.Tensor) -> torch.Tensor:
+    """Mean squared second difference over time. Shape: [T, V, 3] -> scalar (0 for T < 3)."""
+    if vertices.shape[0] < 3:
+        return vertices.sum() * 0
+    return ((vertices[2:] - 2 * vertices[1:-1] + vertices[:-2]) ** 2).sum(-1).mean()
+
+
+def uniform_laplacian(faces: np.ndarray, num_vertices: int) -> torch.Tensor:
+    """Sparse L = I - D^-1 A over mesh edges (random-walk Laplacian). Shape: [V, V] sparse COO."""
+    from .arap import mesh_edges
+
+    e = mesh_edges(faces)
+    e = np.concatenate([e, e[:, ::-1]])
+    degree = np.bincount(e[:, 0], minlength=num_vertices).astype(np.float64)
+    values = -1.0 / np.maximum(degree[e[:, 0]], 1)
+    idx = np.concatenate([e.T, np.stack([np.arange(num_vertices)] * 2)], axis=1)
+    vals = np.concatenate([values, (degree > 0).astype(np.float64)])
+    return torch.sparse_coo_tensor(torch.as_tensor(idx), torch.as_tensor(vals, dtype=torch.float32),
+                                   (num_vertices, num_vertices), check_invariants=True).coalesce()
+
+
+def laplacian_smoothness(field: torch.Tensor, laplacian: torch.Tensor) -> torch.Tensor:
+    """Mean squared Laplacian of a per-vertex field (for example a displacement). Shape: [T, V, 3] -> scalar."""
+    t, v, c = field.shape
+    flat = field.permute(1, 0, 2).reshape(v, t * c)
+    return (torch.sparse.mm(laplacian.to(field.dtype), flat) ** 2).sum() / (t * v)
+
+
+def prior_deviation(vertices: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+    """Mean squared distance from the feed-forward prior. Shape: [T, V, 3] each -> scalar."""
+    return ((vertices - prior) ** 2).sum(-1).mean()

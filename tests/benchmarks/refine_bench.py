@@ -1,0 +1,55 @@
+"""Refinement speed and memory: 200 iterations on a 12-frame clip at 128 px with a 5,334-vertex mesh.
+
+    .venv/bin/python tests/benchmarks/refine_bench.py [--iters 200] [--frames 12] [--size 128]
+
+The clip is a held-out procedural creature (hexapod, seed 11, walking) rendered from the front; the raw
+frames come from the shipped network. Prints the seconds of set-up (graph, weights) and of the
+iterations, seconds per iteration, and the peak resident memory of the process (ru_maxrss).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--iters", type=int, default=200)
+    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--size", type=int, default=128)
+    args = parser.parse_args()
+
+    import numpy as np
+    import torch
+
+    from feedforward.data.clips import ClipConfig, render_clip
+    from feedforward.data.procedural import AssetConfig, generate
+    from feedforward.predict import MotionPredictor
+    from refine.optimize import RefineConfig, Refiner, View
+    from render.camera import default_camera
+
+    torch.set_num_threads(2)
+    torch.set_flush_denormal(True)  # as the commands do (render.console.run_cli)
+    asset = generate(AssetConfig(11, "hexapod", "walk", args.frames))
+    seq = asset.sequence
+    clip = render_clip(asset, ClipConfig(size=256, views=1))
+    video, masks = clip.frames[:, 0] / 255.0, clip.masks[:, 0] / 255.0
+    raw = MotionPredictor.from_checkpoint().predict_normalized(video, seq.vertices[0], seq.faces, seq.colors)
+    t0 = time.perf_counter()
+    refiner = Refiner(seq.vertices[0], seq.faces, seq.colors, RefineConfig(iters=args.iters, size=args.size))
+    setup = time.perf_counter() - t0
+    result = refiner.refine(raw, [View(default_camera(256, 256), video, masks)])
+    total = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+    row = {"vertices": int(seq.vertices.shape[1]), "frames": args.frames, "size": args.size, "iters": args.iters,
+           "setup_s": round(setup, 2), "refine_s": round(result.seconds, 1), "total_s": round(total, 1),
+           "s_per_iter": round(result.seconds / max(1, len(result.history)), 3), "peak_rss_gb": round(peak, 2),
+           "stopped": result.stopped}
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()

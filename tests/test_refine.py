@@ -1,0 +1,176 @@
+"""refine/: the deformation graph, the optimiser (recovery, guard, retargeting) and the alignment step."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from refine.align import Similarity, align_to_frame0, frame0_iou
+from refine.graph import DeformationGraph, farthest_points, fit_node_transforms, graph_weights
+from refine.optimize import RefineConfig, Refiner, View
+from feedforward.metrics import edge_length_distortion
+from render.camera import default_camera
+from render.errors import InputError
+
+
+def _sphere(subdivisions=2, radius=0.3):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    v = np.asarray(m.vertices, np.float32)
+    colors = np.clip(0.5 + v / (2 * radius), 0, 1).astype(np.float32)
+    return v, np.asarray(m.faces, np.int32), colors
+
+
+def _two_prongs():
+    """Two separate boxes 0.02 apart (touching parts that are not connected)."""
+    a = trimesh.creation.box([0.1, 0.6, 0.1])
+    a.apply_translation([-0.06, 0, 0])
+    b = trimesh.creation.box([0.1, 0.6, 0.1])
+    b.apply_translation([0.06, 0, 0])
+    a = a.subdivide().subdivide()
+    b = b.subdivide().subdivide()
+    m = trimesh.util.concatenate([a, b])
+    return np.asarray(m.vertices), np.asarray(m.faces), len(a.vertices)
+
+
+def test_farthest_points_are_spread():
+    pts = np.random.default_rng(0).uniform(size=(500, 3))
+    idx = farthest_points(pts, 20)
+    assert len(set(idx.tolist())) == 20
+    d = np.linalg.norm(pts[idx][:, None] - pts[idx][None], axis=-1) + np.eye(20)
+    assert d.min() > 0.15
+
+
+def test_geodesic_weights_keep_touching_parts_apart():
+    v, f, split = _two_prongs()
+    geo = graph_weights(v, f, num_nodes=12, k=4, geodesic=True)
+    euc = graph_weights(v, f, num_nodes=12, k=4, geodesic=False)
+    for w in (geo, euc):
+        assert np.allclose(w.weights.sum(1), 1, atol=1e-5)
+    side = lambda w: (w.nodes[w.neighbors] >= split)  # node lies on the second box
+    vertex_side = (np.arange(len(v)) >= split)[:, None]
+    cross_geo = ((side(geo) != vertex_side) * geo.weights).sum()
+    cross_euc = ((side(euc) != vertex_side) * euc.weights).sum()
+    assert cross_geo == 0  # no node drives vertices on the other part
+    assert cross_euc > 1.0  # Euclidean weights tie the parts together
+
+
+def test_graph_identity_and_rigid_fit():
+    v, f, _ = _sphere(2)
+    w = graph_weights(v, f, num_nodes=24)
+    raw = np.stack([v, v + 0.1, v @ trimesh.transformations.rotation_matrix(0.6, [0, 1, 0])[:3, :3].T.astype(np.float32)])
+    frames = torch.arange(3)
+    g = DeformationGraph(w, 3, len(v), anchor="raw")
+    assert torch.allclose(g(torch.as_tensor(raw), frames), torch.as_tensor(raw))
+    # anchored at rest, every node starts from its best rigid fit: a rigid motion is reproduced exactly
+    g = DeformationGraph(w, 3, len(v), anchor="rest", rest=v, raw=raw)
+    assert torch.allclose(g(torch.as_tensor(raw), frames), torch.as_tensor(raw), atol=1e-5)
+    rot, trans = fit_node_transforms(torch.as_tensor(v, dtype=torch.float64), torch.as_tensor(raw, dtype=torch.float64), w)
+    assert torch.allclose(torch.det(rot), torch.ones(rot.shape[:2], dtype=rot.dtype))
+
+
+def test_graph_gradcheck():
+    v, f, _ = _sphere(1)
+    w = graph_weights(v, f, num_nodes=8)
+    g = DeformationGraph(w, 2, len(v), anchor="raw").double()
+    raw = torch.as_tensor(v, dtype=torch.float64)[None].repeat(2, 1, 1)
+    frames = torch.arange(2)
+    rot = (torch.randn(2, g.num_nodes, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
+    trans = (torch.randn(2, g.num_nodes, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
+
+    def fn(r, t):
+        return torch.func.functional_call(g, {"rotation": r, "translation": t}, (raw, frames))
+
+    assert torch.autograd.gradcheck(fn, (rot, trans))
+
+
+def test_refine_recovers_translated_frames():
+    """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion."""
+    v, f, c = _sphere(2)
+    gt = np.stack([v, v + [0.06, 0.0, 0.0], v + [0.0, -0.06, 0.0]]).astype(np.float32)
+    cam = default_camera(48, 48)
+    from render.renderer import RenderConfig, Renderer
+
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
+    raw = np.repeat(v[None], 3, axis=0)
+    cfg = RefineConfig(iters=40, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, w_perceptual=0.0,
+                       w_acceleration=0.0)
+    result = Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])])
+    before = np.linalg.norm(raw - gt, axis=-1)[1:].mean()
+    after = np.linalg.norm(result.vertices - gt, axis=-1)[1:].mean()
+    assert after < 0.4 * before, (before, after)
+    assert np.array_equal(result.vertices[0], v)  # frame 0 stays the reference
+    assert len(result.history) == 40 and all(np.isfinite(h["total"]) for h in result.history)
+
+
+def test_refine_retarget_mode_makes_raw_rigid_without_rendering():
+    v, f, c = _sphere(2)
+    rng = np.random.default_rng(0)
+    raw = np.stack([v, v + rng.normal(0, 0.01, v.shape), v + 0.05 + rng.normal(0, 0.01, v.shape)]).astype(np.float32)
+    refiner = Refiner(v, f, c, RefineConfig(iters=30, mode="retarget", nodes=16, w_arap=1.0))
+    result = refiner.refine(raw, [])
+    assert refiner._renderer is None  # no image term, no renderer
+    assert edge_length_distortion(v, result.vertices, f) < 0.5 * edge_length_distortion(v, raw, f)
+
+
+def test_divergence_guard_restores_best(monkeypatch):
+    v, f, c = _sphere(1)
+    raw = np.repeat(v[None], 3, axis=0) + 0.01
+    raw[0] = v
+    refiner = Refiner(v, f, c, RefineConfig(iters=12, mode="retarget", nodes=8))
+    real = refiner._loss_terms
+    calls = {"n": 0}
+
+    def flaky(*args):
+        calls["n"] += 1
+        terms = real(*args)
+        if calls["n"] % 3 == 0:
+            terms["arap"] = terms["arap"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(refiner, "_loss_terms", flaky)
+    result = refiner.refine(raw, [])
+    assert result.restores >= 3 and np.isfinite(result.vertices).all()
+    assert any("restored" in h.get("event", "") for h in result.history)
+
+    monkeypatch.setattr(refiner, "_loss_terms", lambda *a: {"arap": real(*a)["arap"] * float("nan")})
+    result = refiner.refine(raw, [])
+    assert result.stopped == "diverged" and np.array_equal(result.vertices, raw)
+
+
+def test_refine_config_and_input_errors():
+    v, f, c = _sphere(1)
+    with pytest.raises(InputError):
+        RefineConfig(iters=-1)
+    with pytest.raises(InputError):
+        RefineConfig(w_arap=float("nan"))
+    with pytest.raises(InputError):
+        RefineConfig(mode="other")
+    refiner = Refiner(v, f, c, RefineConfig(iters=2))
+    with pytest.raises(InputError):
+        refiner.refine(np.zeros((2, 5, 3)), [])
+    bad = np.repeat(v[None], 2, axis=0)
+    bad[1, 0, 0] = np.nan
+    with pytest.raises(InputError):
+        refiner.refine(bad, [])
+    # nothing to refine: one frame, or zero iterations
+    assert np.array_equal(refiner.refine(v[None], []).vertices, v[None])
+    assert Refiner(v, f, c, RefineConfig(iters=0)).refine(np.repeat(v[None], 2, 0), []).history == []
+
+
+def test_alignment_recovers_a_shifted_scaled_mesh():
+    v, f, c = _sphere(2)
+    box = trimesh.creation.box([0.5, 0.3, 0.2])
+    v = np.asarray(box.subdivide().subdivide().vertices, np.float32)
+    f = np.asarray(box.subdivide().subdivide().faces, np.int32)
+    c = np.full_like(v, 0.8)
+    cam = default_camera(64, 64)
+    from render.renderer import RenderConfig, Renderer
+
+    renderer = Renderer(f, c, RenderConfig(spp=4))
+    truth = Similarity(1.25, None, np.array([0.12, -0.08, 0.0]))
+    _, alpha = renderer.render_numpy(truth.apply(v), cam, seed=0)
+    before = frame0_iou(renderer, v, cam, alpha[0, 0])
+    sim, after = align_to_frame0(renderer, v, cam, alpha[0, 0], iters=30, yaws=(0.0,))
+    assert before < 0.6 and after > 0.9, (before, after)
+    assert sim.scale == pytest.approx(1.25, rel=0.1)
+    assert np.allclose(sim.invert(sim.apply(v)), v, atol=1e-5)

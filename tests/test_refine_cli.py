@@ -1,0 +1,206 @@
+"""The ``refine`` command end to end on a tiny case, its exports, ``refine compare`` and every bad-input path."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from refine.cli import compare, main
+from refine.pipeline import estimate_memory_gb, read_pc2
+from render.camera import Camera, default_camera, save_cameras
+from render.console import run_cli
+from render.io.export import load_npz
+from render.io.mesh import load_mesh
+from render.io.video import write_video
+
+SIZE = 48
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A coloured sphere in arbitrary units and position (the mesh), and a 4-frame video of it moving."""
+    root = tmp_path_factory.mktemp("tiny")
+    m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    v = np.asarray(m.vertices, np.float32)
+    colors = np.clip(0.5 + 0.5 * v, 0, 1)
+    offset = np.array([3.0, -2.0, 5.0], np.float32)
+    scale = 7.0
+    mesh = trimesh.Trimesh(v * scale + offset, m.faces, vertex_colors=(colors * 255).astype(np.uint8), process=False)
+    mesh.export(root / "ball.ply")
+    from render.renderer import RenderConfig, Renderer
+
+    renderer = Renderer(np.asarray(m.faces, np.int32), colors.astype(np.float32), RenderConfig(spp=4))
+    # normalised space: extent 2 -> 1, so radius 0.5
+    frames = np.stack([v * 0.5 + [0.03 * t, 0.0, 0.0] for t in range(4)]).astype(np.float32)
+    rgb, _ = renderer.render_numpy(frames, default_camera(SIZE, SIZE), seed=0)
+    write_video(root / "ball.mp4", rgb[:, 0], 12.0)
+    return root
+
+
+def _run(argv):
+    return run_cli(main, argv)
+
+
+def test_refine_end_to_end_with_every_export(tiny, tmp_path):
+    out = tmp_path / "out"
+    rc = _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
+               "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--export-obj", "--export-pc2"])
+    assert rc == 0
+    for name in ("raw.npz", "refined.npz", "raw.glb", "refined.glb", "compare.mp4", "report.json", "report.md",
+                 "loss.png", "raw.pc2", "refined.pc2", "obj/frame_0000.obj"):
+        assert (out / name).is_file(), name
+    mesh = load_mesh(tiny / "ball.ply")
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"] == 4 and report["refine"]["iters"] == 2
+    assert len(report["refinement"]["history"]) == 2
+    assert set(report["metrics"]) == {"raw", "refined"}
+    for name in ("raw", "refined"):
+        seq = load_npz(out / f"{name}.npz")
+        assert seq.vertices.shape == (4, mesh.num_vertices, 3) and seq.fps == pytest.approx(12.0)
+        assert np.array_equal(seq.vertices[0], mesh.vertices)  # frame 0 is the reference, in its own units
+        assert np.array_equal(seq.faces, mesh.faces)
+        # the outputs stay in the mesh's coordinates (centre near (3, -2, 5), radius 7)
+        assert np.abs(seq.vertices.mean(axis=1) - [3, -2, 5]).max() < 1.5
+        from render.io.gltf import load_animation
+
+        glb = load_animation(out / f"{name}.glb", fps=12.0)
+        assert np.abs(glb.vertices[:4] - seq.vertices).max() < 1e-3 * 14
+        assert np.allclose(read_pc2(out / f"{name}.pc2"), seq.vertices)
+    obj = trimesh.load(out / "obj" / "frame_0003.obj", process=False)
+    assert np.allclose(obj.vertices, load_npz(out / "refined.npz").vertices[3], atol=1e-5)
+    # the existing output is kept without --overwrite
+    assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0"]) == 2
+    assert (out / "refined.npz").is_file()
+
+    result = compare([str(out)])
+    assert [e["name"].split(":")[-1] for e in result["entries"]] == ["raw", "refined"]
+    assert result["mean_distance"] >= 0
+
+
+def test_fast_mode_and_reproducibility(tiny, tmp_path):
+    args = [str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--decode-size", str(SIZE),
+            "--quiet", "--no-compare-video"]
+    assert _run(args + ["--iters", "0", "--out", str(tmp_path / "a")]) == 0
+    assert _run(args + ["--iters", "0", "--out", str(tmp_path / "b")]) == 0
+    assert not (tmp_path / "a" / "refined.npz").exists() and not (tmp_path / "a" / "compare.mp4").exists()
+    a, b = load_npz(tmp_path / "a" / "raw.npz"), load_npz(tmp_path / "b" / "raw.npz")
+    assert np.array_equal(a.vertices, b.vertices)  # seeded
+    result = compare([str(tmp_path / "a"), str(tmp_path / "b")])
+    assert result["mean_distance"] == 0
+    with pytest.raises(Exception):
+        compare([str(tmp_path / "a")])  # no refined result to compare with
+    # refinement is seeded too: two runs with the same seed agree, another seed differs
+    for name, seed in (("c", "0"), ("d", "0"), ("e", "5")):
+        assert _run(args + ["--iters", "3", "--size", "32", "--nodes", "8", "--seed", seed,
+                            "--out", str(tmp_path / name)]) == 0
+    c, d, e = (load_npz(tmp_path / n / "refined.npz").vertices for n in "cde")
+    # the renderer's multithreaded gradient sums differ in the last bits between runs (measured ~1e-7 of 14)
+    assert np.abs(c - d).max() < 1e-5 * 14 and np.abs(c - e).max() > 1e-3
+
+
+def test_one_frame_video(tiny, tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    import av  # noqa: F401  (decoding the mp4's first frame through the project's reader)
+    from render.io.video import read_video
+
+    first = read_video(tiny / "ball.mp4").frames[0]
+    Image.fromarray((first * 255).astype(np.uint8)).save(folder / "0.png")
+    out = tmp_path / "one"
+    assert _run([str(folder), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "3", "--quiet",
+                 "--decode-size", str(SIZE), "--size", "32"]) == 0
+    seq = load_npz(out / "refined.npz")
+    assert seq.vertices.shape[0] == 1
+
+
+def test_camera_file_and_multiview(tiny, tmp_path):
+    mesh = load_mesh(tiny / "ball.ply")
+    centre = mesh.vertices.mean(axis=0)
+    # the default camera expressed in the mesh's units: distance 2.2 in the normalised space = 2.2 * 14
+    cam = Camera(position=tuple(centre + [0, 0, 2.2 * 14]), target=tuple(centre), width=SIZE, height=SIZE)
+    save_cameras(tmp_path / "cam.json", [cam])
+    out = tmp_path / "cam"
+    assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--camera", str(tmp_path / "cam.json"),
+                 "--out", str(out), "--iters", "2", "--size", "32", "--quiet", "--no-compare-video"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["alignment"]["iou_before"] > 0.8  # the camera maps the mesh onto the video
+    save_cameras(tmp_path / "cams.json", [cam, cam])
+    out2 = tmp_path / "multi"
+    assert _run([str(tiny / "ball.mp4"), str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--camera",
+                 str(tmp_path / "cams.json"), "--out", str(out2), "--iters", "2", "--size", "32", "--quiet",
+                 "--no-compare-video"]) == 0
+    assert len(json.loads((out2 / "report.json").read_text())["cameras"]) == 2
+
+
+BAD = [
+    (["missing.mp4", "--mesh", "{mesh}"], "video not found"),
+    (["{video}", "--mesh", "missing.ply"], "mesh file not found"),
+    (["{video}", "--mesh", "{corrupt}"], "cannot read mesh"),
+    (["{corrupt}", "--mesh", "{mesh}"], ""),
+    (["{video}", "--mesh", "{mesh}", "--iters", "-3"], "iters"),
+    (["{video}", "--mesh", "{mesh}", "--size", "100000"], "size"),
+    (["{video}", "--mesh", "{mesh}", "--w-arap", "nan"], "w_arap"),
+    (["{video}", "--mesh", "{mesh}", "--align", "sideways"], "align"),
+    (["{video}", "--mesh", "{mesh}", "--mode", "dance"], "mode"),
+    (["{video}", "--mesh", "{mesh}", "--fps", "-1"], "fps"),
+    (["{video}", "--mesh", "{mesh}", "--camera", "{corrupt}"], "camera"),
+    (["{video}", "{video}", "--mesh", "{mesh}"], "camera"),
+    (["{video}", "--mesh", "{mesh}", "--max-frames", "2"], "more than --max-frames"),
+    (["{video}", "--mesh", "{mesh}", "--max-memory-gb", "0.0001"], "GB"),
+    (["{video}", "--mesh", "{mesh}", "--checkpoint", "{corrupt}"], ""),
+    (["{video}", "--mesh", "{mesh}", "--perceptual", "alexnet"], "perceptual"),
+    (["{video}", "--mesh", "{mesh}", "--silhouette-blur", "a,b"], "silhouette_blur"),
+    (["{video}", "--mesh", "{mesh}", "--no-such-option"], "unrecognized"),
+    (["{black}", "--mesh", "{mesh}"], "empty foreground"),
+    (["{video}", "--mesh", "{nan_mesh}"], ""),
+    (["compare", "{missing_dir}"], "not found"),
+    (["compare", "{tmp}"], "report.json"),
+]
+
+
+@pytest.mark.parametrize("argv,message", BAD, ids=[" ".join(a)[:40] for a, _ in BAD])
+def test_bad_input_one_line_and_exit_2(tiny, tmp_path, capsys, argv, message):
+    corrupt = tmp_path / "corrupt.ply"
+    corrupt.write_bytes(b"ply\nformat nonsense\n\x00\x01")
+    black = tmp_path / "black"
+    black.mkdir()
+    from PIL import Image
+
+    Image.fromarray(np.zeros((SIZE, SIZE, 3), np.uint8)).save(black / "0.png")
+    nan_mesh = tmp_path / "nan.obj"
+    nan_mesh.write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
+    values = {"mesh": tiny / "ball.ply", "video": tiny / "ball.mp4", "corrupt": corrupt, "black": black,
+              "nan_mesh": nan_mesh, "missing_dir": tmp_path / "nope", "tmp": tmp_path}
+    args = [a.format(**values) for a in argv]
+    out = tmp_path / "out"
+    if args[0] != "compare":
+        args += ["--out", str(out), "--quiet", "--decode-size", str(SIZE), "--iters", "2"] if "--iters" not in args else \
+            ["--out", str(out), "--quiet", "--decode-size", str(SIZE)]
+    capsys.readouterr()
+    assert _run(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err, err
+    assert message.lower() in err.lower()
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")]  # no partial output
+
+
+def test_memory_estimate_refuses_absurd_jobs():
+    assert estimate_memory_gb(12, 5_000, 256, 128, 200) < 2
+    assert estimate_memory_gb(1000, 200_000, 256, 128, 200) > 16
+
+
+def test_help_documents_every_option():
+    result = subprocess.run([sys.executable, "-m", "refine.cli", "--help"], capture_output=True, text=True,
+                            cwd=Path(__file__).parents[1])
+    assert result.returncode == 0
+    for option in ("--iters", "--out", "--camera", "--mesh", "--overwrite", "--quiet", "--seed", "--mode",
+                   "--perceptual", "--w-arap", "--align", "--export-pc2", "--max-memory-gb"):
+        assert option in result.stdout
+    assert "(default: 200)" in result.stdout

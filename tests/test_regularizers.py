@@ -1,0 +1,234 @@
+"""regularizers/: ARAP with cotangent weights and Procrustes rotations, image and smoothness losses, LPIPS loading."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from feedforward.metrics import edge_length_distortion
+from regularizers.arap import ARAPLoss, arap_energy, cotangent_weights, procrustes_rotations, uniform_weights
+from regularizers.losses import (acceleration, laplacian_smoothness, pixel_loss, prior_deviation, silhouette_loss,
+                                 ssim_loss, uniform_laplacian, velocity)
+from regularizers.perceptual import (LPIPS, VGGBackbone, load_lpips_weights, load_vgg16, perceptual_distance,
+                                     perceptual_from_spec)
+
+
+def _sphere(subdivisions=1):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.4)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def _rotation(axis, angle):
+    return trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
+
+
+def _naive_cot_weight(v, f, i, j):
+    """(cot a + cot b) / 2 over the triangles sharing edge ij, by hand."""
+    total = 0.0
+    for tri in f:
+        if i in tri and j in tri:
+            k = [x for x in tri if x not in (i, j)][0]
+            a, b = v[i] - v[k], v[j] - v[k]
+            total += 0.5 * np.dot(a, b) / np.linalg.norm(np.cross(a, b))
+    return total
+
+
+def _naive_arap(p, q, v_edges, rotations):
+    e = 0.0
+    for (i, j), w in v_edges:
+        r = (q[i] - q[j]) - rotations[i] @ (p[i] - p[j])
+        e += w * r @ r
+    return e
+
+
+def test_cotangent_weights_match_hand_computed():
+    v, f = _sphere(0)
+    rng = np.random.default_rng(0)
+    v = v + rng.normal(0, 0.02, v.shape)
+    g = cotangent_weights(v, f, clamp=None)
+    for (i, j), w in zip(g.edges.numpy()[:30], g.weights.numpy()[:30]):
+        assert w == pytest.approx(_naive_cot_weight(v, f, i, j), rel=1e-5, abs=1e-7)
+
+
+def test_procrustes_recovers_rotation_and_never_reflects():
+    v, f = _sphere(1)
+    g = cotangent_weights(v, f)
+    r = _rotation([0.3, 1.0, -0.2], 1.1)
+    rest = torch.as_tensor(v)
+    rot = procrustes_rotations(rest, rest @ torch.as_tensor(r).T + 0.3, g)
+    assert torch.allclose(rot, torch.as_tensor(r).expand_as(rot), atol=1e-6)
+    # a mirrored shape: the best proper rotation, det +1, not the reflection
+    mirrored = rest * torch.tensor([-1.0, 1.0, 1.0], dtype=rest.dtype)
+    rot = procrustes_rotations(rest, mirrored, g)
+    assert torch.allclose(torch.det(rot), torch.ones(len(v), dtype=rot.dtype), atol=1e-6)
+
+
+def test_arap_zero_for_rigid_motion_and_matches_naive_sum():
+    v, f = _sphere(1)
+    g = cotangent_weights(v, f)
+    rest = torch.as_tensor(v)
+    rigid = rest @ torch.as_tensor(_rotation([1, 0.5, 0], 0.7)).T + torch.tensor([0.1, -0.2, 0.3], dtype=rest.dtype)
+    assert float(arap_energy(rest, rigid, g)) < 1e-12
+    rng = np.random.default_rng(1)
+    q = v + rng.normal(0, 0.03, v.shape)
+    rot = procrustes_rotations(rest, torch.as_tensor(q), g)
+    naive = _naive_arap(v, q, zip(g.edges.numpy(), g.weights.numpy()), rot.numpy())
+    scale = sum(w * np.sum((v[i] - v[j]) ** 2) for (i, j), w in zip(g.edges.numpy(), g.weights.numpy()))
+    assert float(arap_energy(rest, torch.as_tensor(q), g)) == pytest.approx(naive / scale, rel=1e-5)
+
+
+def test_procrustes_rotations_minimise_the_energy():
+    """The fitted rotation is the best per vertex: perturbing any rotation raises the energy."""
+    v, f = _sphere(1)
+    g = cotangent_weights(v, f)
+    rng = np.random.default_rng(2)
+    q = torch.as_tensor(v + rng.normal(0, 0.05, v.shape))
+    rest = torch.as_tensor(v)
+    rot = procrustes_rotations(rest, q, g)
+    base = float(arap_energy(rest, q, g, rot))
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        bumped = rot @ torch.as_tensor(_rotation(axis, 0.05))
+        assert float(arap_energy(rest, q, g, bumped)) > base
+
+
+def test_arap_rotation_mode_gradient_matches_finite_differences():
+    """With Procrustes rotations held fixed, the gradient is that of min_R E (envelope theorem): compare it
+    with central differences of the energy whose rotations are re-fitted at every evaluation."""
+    v, f = _sphere(1)
+    g = cotangent_weights(v, f)
+    g.weights = g.weights.double()
+    rest = torch.as_tensor(v)
+    rng = np.random.default_rng(3)
+    q = torch.as_tensor(v + rng.normal(0, 0.04, v.shape), dtype=torch.float64).requires_grad_(True)
+    arap_energy(rest, q, g).backward()
+    eps = 1e-6
+    for idx in [(0, 0), (5, 1), (17, 2), (33, 0)]:
+        plus, minus = q.detach().clone(), q.detach().clone()
+        plus[idx] += eps
+        minus[idx] -= eps
+        fd = (float(arap_energy(rest, plus, g)) - float(arap_energy(rest, minus, g))) / (2 * eps)
+        assert float(q.grad[idx]) == pytest.approx(fd, rel=1e-4, abs=1e-9)
+
+
+def test_arap_free_rotations_gradcheck():
+    v, f = _sphere(0)
+    g = uniform_weights(f, len(v))
+    g.weights = g.weights.double()
+    rest = torch.as_tensor(v)
+    rng = np.random.default_rng(4)
+    q = torch.as_tensor(v + rng.normal(0, 0.05, v.shape)).requires_grad_(True)
+    rot = torch.as_tensor(np.stack([_rotation(rng.normal(size=3), 0.2) for _ in v])).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: arap_energy(rest, a, g, b), (q, rot))
+
+
+def test_arap_loss_against_rest_and_previous_frame():
+    v, f = _sphere(1)
+    loss = ARAPLoss(v.astype(np.float32), f)
+    rest = torch.as_tensor(v, dtype=torch.float32)
+    frames = torch.stack([rest, rest * 1.0, rest @ torch.as_tensor(_rotation([0, 1, 0], 0.5), dtype=torch.float32).T])
+    assert float(loss(frames)) < 1e-10
+    stretched = frames * torch.tensor([1.3, 1.0, 1.0])
+    assert float(loss(stretched)) > 1e-3
+    # between frames: a stretched shape that only translates over time is rigid in time
+    moving = stretched[:1] + torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.2, 0.1, 0.0]])[:, None]
+    assert float(loss(moving, against="previous")) < 1e-10
+    assert float(loss(moving)) > 1e-3
+    with pytest.raises(ValueError):
+        loss(frames, against="nothing")
+
+
+def test_edge_length_distortion():
+    v, f = _sphere(1)
+    assert edge_length_distortion(v, v[None] * 1.0, f) == pytest.approx(0.0)
+    assert edge_length_distortion(v, v[None] * 1.1, f) == pytest.approx(0.1, rel=1e-6)
+
+
+def test_image_losses():
+    a = torch.zeros(2, 8, 8)
+    a[:, 2:6, 2:6] = 1
+    assert float(silhouette_loss(a, a)) == 0 and float(silhouette_loss(a, a, "iou")) == pytest.approx(0, abs=1e-6)
+    b = torch.zeros(2, 8, 8)
+    b[:, 2:6, 4:8] = 1  # overlaps a in 8 of 24 pixels
+    assert float(silhouette_loss(a, b, "iou")) == pytest.approx(1 - 8 / 24)
+    assert float(silhouette_loss(a, b)) == pytest.approx(16 / 64)
+    x = torch.rand(2, 16, 16, 3)
+    assert float(pixel_loss(x, x)) == 0 and float(ssim_loss(x, x)) == pytest.approx(0, abs=1e-5)
+    assert float(ssim_loss(x, torch.rand(2, 16, 16, 3))) > 0.1
+    with pytest.raises(ValueError):
+        silhouette_loss(a, b, "nope")
+
+
+def test_temporal_terms():
+    t = torch.arange(5, dtype=torch.float64)[:, None, None] * torch.tensor([1.0, 0, 0], dtype=torch.float64)
+    line = t.expand(5, 3, 3)
+    assert float(velocity(line)) == pytest.approx(1.0)
+    assert float(acceleration(line)) == pytest.approx(0.0)
+    assert float(acceleration(line ** 2)) == pytest.approx(4.0)
+    assert float(velocity(line[:1])) == 0 and float(acceleration(line[:2])) == 0
+    assert float(prior_deviation(line, line + 0.5)) == pytest.approx(0.75)  # 3 x 0.5^2
+
+
+def test_laplacian_smoothness_zero_on_constant_field_and_matches_dense():
+    v, f = _sphere(1)
+    lap = uniform_laplacian(f, len(v))
+    const = torch.ones(2, len(v), 3)
+    assert float(laplacian_smoothness(const, lap)) == pytest.approx(0.0, abs=1e-10)
+    field = torch.as_tensor(np.random.default_rng(5).normal(size=(2, len(v), 3)), dtype=torch.float32)
+    dense = lap.to_dense()
+    expected = sum(float(((dense @ field[t]) ** 2).sum()) for t in range(2)) / (2 * len(v))
+    assert float(laplacian_smoothness(field, lap)) == pytest.approx(expected, rel=1e-5)
+    field.requires_grad_(True)
+    laplacian_smoothness(field, lap).backward()
+    assert torch.isfinite(field.grad).all()
+
+
+TINY = ((4, 1), (6, 1), (8, 2))
+
+
+def test_vgg_and_lpips_weights_load_from_local_files(tmp_path):
+    """Real LPIPS loading code, on a tiny random VGG in torchvision's state-dict layout and random LPIPS
+    weights in the LPIPS package's layout (lin{l}.model.1.weight)."""
+    torch.manual_seed(0)
+    source = VGGBackbone(TINY)
+    state = {k: v for k, v in source.state_dict().items() if k.startswith("features.")}
+    state["classifier.0.weight"] = torch.zeros(2, 2)  # a full vgg16 checkpoint also has a classifier
+    torch.save(state, tmp_path / "vgg.pth")
+    lin = {f"lin{i}.model.1.weight": torch.rand(1, c, 1, 1) for i, (c, _) in enumerate(TINY)}
+    torch.save(lin, tmp_path / "lin.pth")
+    loaded = load_vgg16(tmp_path / "vgg.pth", TINY)
+    x, y = torch.rand(2, 3, 16, 16), torch.rand(2, 3, 16, 16)
+    for a, b in zip(loaded(x), source(x)):
+        assert torch.allclose(a, b)
+    weights = load_lpips_weights(tmp_path / "lin.pth", loaded.channels)
+    metric = LPIPS.from_files(tmp_path / "vgg.pth", tmp_path / "lin.pth", TINY)
+    expected = perceptual_distance(x, y, source, weights)
+    assert torch.allclose(metric(x, y), expected)
+    assert float(metric(x, x).abs().max()) < 1e-6
+    # the by-hand LPIPS formula on the first layer alone
+    fx, fy = source(x)[0], source(y)[0]
+    nx = fx / fx.norm(dim=1, keepdim=True).clamp_min(1e-10)
+    ny = fy / fy.norm(dim=1, keepdim=True).clamp_min(1e-10)
+    layer0 = ((nx - ny) ** 2 * weights[0][None, :, None, None]).sum(1).mean((1, 2))
+    one_layer = perceptual_distance(x, y, _FirstLayer(source), weights[:1])
+    assert torch.allclose(one_layer, layer0, atol=1e-6)
+    with pytest.raises(ValueError):
+        load_lpips_weights(tmp_path / "lin.pth", [5, 6, 8])
+    with pytest.raises(FileNotFoundError):
+        load_vgg16(tmp_path / "missing.pth")
+
+
+class _FirstLayer(torch.nn.Module):
+    def __init__(self, backbone):
+        super().__init__()
+        self.backbone = backbone
+
+    def forward(self, x):
+        return self.backbone(x)[:1]
+
+
+def test_perceptual_spec():
+    x = torch.rand(1, 3, 32, 32)
+    assert float(perceptual_from_spec("filterbank")(x, x)) < 1e-6
+    with pytest.raises(ValueError):
+        perceptual_from_spec("alexnet")
