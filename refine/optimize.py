@@ -282,7 +282,7 @@ class Refiner:
             if (it + 1) % cfg.check_every == 0:
                 # only a fully unlocked curriculum gives comparable losses
                 comparable = len(unlocked) == len(trainable)
-                if comparable and ema < best[0] * (1 - 1e-3):
+                if comparable and (not math.isfinite(best[0]) or ema < best[0] - max(1e-3 * best[0], 1e-9)):
                     best, rising, stall = (ema, it, copy.deepcopy(model.state_dict())), 0, 0
                 elif comparable:
                     stall += 1

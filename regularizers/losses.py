@@ -98,3 +98,37 @@ def laplacian_smoothness(field: torch.Tensor, laplacian: torch.Tensor) -> torch.
 def prior_deviation(vertices: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
     """Mean squared distance from the feed-forward prior. Shape: [T, V, 3] each -> scalar."""
     return ((vertices - prior) ** 2).sum(-1).mean()
+
+
+# --- thin module forms -------------------------------------------------------------------------------------
+class SilhouetteLoss(torch.nn.Module):
+    """:func:`multiscale_silhouette_loss` as a module."""
+
+    def __init__(self, sigmas=(0.0, 2.0, 6.0), kind: str = "mse"):
+        super().__init__()
+        self.sigmas, self.kind = tuple(sigmas), kind
+
+    def forward(self, alpha: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return multiscale_silhouette_loss(alpha, target, self.sigmas, self.kind)
+
+
+class TemporalSmoothness(torch.nn.Module):
+    """``w_velocity * velocity + w_acceleration * acceleration`` of a vertex sequence [T, V, 3]."""
+
+    def __init__(self, w_velocity: float = 0.0, w_acceleration: float = 1.0):
+        super().__init__()
+        self.w_velocity, self.w_acceleration = w_velocity, w_acceleration
+
+    def forward(self, vertices: torch.Tensor) -> torch.Tensor:
+        return self.w_velocity * velocity(vertices) + self.w_acceleration * acceleration(vertices)
+
+
+class LaplacianSmoothness(torch.nn.Module):
+    """:func:`laplacian_smoothness` of a per-vertex field [T, V, 3] on a fixed mesh."""
+
+    def __init__(self, faces: np.ndarray, num_vertices: int):
+        super().__init__()
+        self.laplacian = uniform_laplacian(faces, num_vertices)
+
+    def forward(self, field: torch.Tensor) -> torch.Tensor:
+        return laplacian_smoothness(field, self.laplacian)

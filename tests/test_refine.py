@@ -174,3 +174,11 @@ def test_alignment_recovers_a_shifted_scaled_mesh():
     assert before < 0.6 and after > 0.9, (before, after)
     assert sim.scale == pytest.approx(1.25, rel=0.1)
     assert np.allclose(sim.invert(sim.apply(v)), v, atol=1e-5)
+
+
+def test_early_stopping_ends_a_stalled_run():
+    v, f, c = _sphere(1)
+    raw = np.repeat(v[None], 4, axis=0)  # already rigid: nothing left to improve
+    cfg = RefineConfig(iters=200, mode="retarget", nodes=8, curriculum=0, check_every=5, early_stop_patience=2)
+    result = Refiner(v, f, c, cfg).refine(raw, [])
+    assert result.stopped == "early stop" and len(result.history) < 200

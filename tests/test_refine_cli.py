@@ -204,3 +204,17 @@ def test_help_documents_every_option():
                    "--perceptual", "--w-arap", "--align", "--export-pc2", "--max-memory-gb"):
         assert option in result.stdout
     assert "(default: 200)" in result.stdout
+
+
+def test_ctrl_c_leaves_no_output(tiny, tmp_path, monkeypatch, capsys):
+    from refine import optimize
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(optimize.Refiner, "refine", interrupted)
+    out = tmp_path / "out"
+    rc = _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2", "--quiet",
+               "--decode-size", str(SIZE)])
+    assert rc == 130 and "no output" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".out.*"))

@@ -232,3 +232,36 @@ def test_perceptual_spec():
     assert float(perceptual_from_spec("filterbank")(x, x)) < 1e-6
     with pytest.raises(ValueError):
         perceptual_from_spec("alexnet")
+
+
+def test_thin_modules_match_functions():
+    from regularizers.losses import LaplacianSmoothness, SilhouetteLoss, TemporalSmoothness, multiscale_silhouette_loss
+
+    a, b = torch.rand(2, 16, 16), torch.rand(2, 16, 16)
+    assert torch.allclose(SilhouetteLoss()(a, b), multiscale_silhouette_loss(a, b))
+    assert float(SilhouetteLoss()(a, a)) == 0
+    seq = torch.rand(4, 5, 3)
+    assert torch.allclose(TemporalSmoothness(0.5, 2.0)(seq), 0.5 * velocity(seq) + 2.0 * acceleration(seq))
+    v, f = _sphere(0)
+    field = torch.rand(2, len(v), 3)
+    assert torch.allclose(LaplacianSmoothness(f, len(v))(field), laplacian_smoothness(field, uniform_laplacian(f, len(v))))
+
+
+def test_multiscale_silhouette_widens_the_basin():
+    """A soft box 8 pixels left of its target: the sharp loss gives (almost) no gradient on its offset, the
+    blurred terms pull it towards the target."""
+    from regularizers.losses import multiscale_silhouette_loss
+
+    target = torch.zeros(1, 32, 32)
+    target[:, 10:20, 20:28] = 1
+    cols = torch.arange(32, dtype=torch.float32)
+    rows = ((torch.arange(32) >= 10) & (torch.arange(32) < 20)).float()[:, None]
+
+    def grad(sigmas):
+        shift = torch.zeros((), requires_grad=True)
+        box = torch.sigmoid((cols - 4 - shift) / 0.3) - torch.sigmoid((cols - 12 - shift) / 0.3)
+        multiscale_silhouette_loss((rows * box)[None], target, sigmas=sigmas).backward()
+        return float(shift.grad)
+
+    assert abs(grad((0.0,))) < 1e-6
+    assert grad((0.0, 6.0)) < -1e-4
