@@ -92,12 +92,14 @@ def estimate_memory_gb(frames: int, vertices: int, size: int, refine_size: int, 
     """Peak resident memory of a job, from measured figures: about 0.6 GB of libraries and renderer, the
     network (about 2.8 GB per 256-frame window at the shipped width, measured 3.2 GB at 300 frames),
     per-frame vertex arrays (raw, refined, mesh-coordinate copies, and with refinement the residuals,
-    their gradients and Adam's two moments: about 14 copies of [T, V, 3] float32) and the decoded frames."""
+    their gradients and Adam's two moments: about 14 copies of [T, V, 3] float32), the decoded frames, and
+    about 9 kB per vertex for the graph fit, ARAP and the scene (measured: 3.07 GB peak for 203,522
+    vertices and 14 frames, where the terms before it give 1.2 GB)."""
     window = min(frames, 256)
     per_vertex_frame = 12 * (14 if iters > 0 else 6)
     video = frames * (size * size * 4 + refine_size * refine_size * 16)
     return (0.6e9 + 2.8e9 * window / 256 * min(1.0, vertices / 4096 + 0.1) + frames * vertices * per_vertex_frame
-            + video) / 1e9
+            + video + 9e3 * vertices) / 1e9
 
 
 def _decode(path: Path, size: tuple[int, int], fps: float, max_frames: int, track,
