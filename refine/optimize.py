@@ -116,7 +116,7 @@ class RefineConfig:
         if self.mode not in ("reconstruct", "retarget"):
             raise InputError(f"mode must be 'reconstruct' or 'retarget', got {self.mode!r}")
         try:
-            sigmas = [float(x) for x in str(self.silhouette_blur).split(",") if x.strip()]
+            sigmas = self.blur_sigmas
         except ValueError:
             raise InputError(f"silhouette_blur must be comma-separated numbers, got {self.silhouette_blur!r}") from None
         if not sigmas or any(not (0 <= x <= 64) for x in sigmas):
@@ -133,6 +133,17 @@ class RefineConfig:
         for name, value in asdict(self).items():
             if name.startswith(("w_", "lr")) and not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be finite and >= 0, got {value}")
+
+    @property
+    def blur_sigmas(self) -> list[float]:
+        """``silhouette_blur`` parsed (raises ValueError on text that is not numbers)."""
+        return [float(x) for x in str(self.silhouette_blur).split(",") if x.strip()]
+
+
+def scaled_camera(camera: Camera, size: int) -> Camera:
+    """``camera`` resized so that its longer side is ``size`` pixels (aspect kept, at least 8 pixels)."""
+    scale = size / max(camera.width, camera.height)
+    return camera.resized(max(8, round(camera.width * scale)), max(8, round(camera.height * scale)))
 
 
 @dataclass
@@ -181,7 +192,7 @@ class Refiner:
                                      geodesic=self.config.geodesic)
         self._renderer = None
         self._perceptual = None
-        self._sigmas = [float(x) for x in self.config.silhouette_blur.split(",") if x.strip()]
+        self._sigmas = self.config.blur_sigmas
 
     @property
     def renderer(self):
@@ -198,11 +209,9 @@ class Refiner:
         for view in views:
             if len(view.frames) != num_frames or len(view.masks) != num_frames:
                 raise InputError(f"a view has {len(view.frames)} frames, the raw sequence {num_frames}")
-            scale = self.config.size / max(view.camera.width, view.camera.height)
-            w = max(8, int(round(view.camera.width * scale)))
-            h = max(8, int(round(view.camera.height * scale)))
-            out.append((view.camera.resized(w, h), torch.as_tensor(_resize(view.frames, w, h)),
-                        torch.as_tensor(_resize(view.masks, w, h))))
+            camera = scaled_camera(view.camera, self.config.size)
+            w, h = camera.width, camera.height
+            out.append((camera, torch.as_tensor(_resize(view.frames, w, h)), torch.as_tensor(_resize(view.masks, w, h))))
         sizes = {(c.width, c.height) for c, _, _ in out}
         if len(sizes) > 1:
             raise InputError(f"input views must share an aspect ratio, got sizes {sorted(sizes)}")

@@ -31,7 +31,7 @@ from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh
 from render.io.video import iter_frames, label as _label, write_video
 
 from .align import Similarity, align_to_frame0, frame0_iou
-from .optimize import RefineConfig, Refiner, View, _resize
+from .optimize import RefineConfig, Refiner, View, _resize, scaled_camera
 
 DEFAULT_SIZE = 256
 
@@ -327,9 +327,9 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         for camera, frames, masks in inputs.views:
             cam = (camera.transformed(norm.scale, -np.asarray(norm.center) * norm.scale) if camera
                    else default_camera(frames.shape[2], frames.shape[1]))
-            scale = rcfg.size / max(cam.width, cam.height)
-            w, h = max(8, round(cam.width * scale)), max(8, round(cam.height * scale))
-            views.append(View(cam.resized(w, h), _resized_float(frames, w, h), _resized_float(masks, w, h)))
+            cam = scaled_camera(cam, rcfg.size)
+            w, h = cam.width, cam.height
+            views.append(View(cam, _resized_float(frames, w, h), _resized_float(masks, w, h)))
         refiner = Refiner(rest, mesh.faces, mesh.colors, rcfg)
         renderer = refiner.renderer
 
@@ -452,8 +452,7 @@ def _compare_video(path: Path, renderer, inputs: Inputs, camera: Camera, raw: np
                    side: int) -> None:
     """input | raw | refined | raw and refined from a view the input never showed (+90 degrees)."""
     size = min(side, DEFAULT_SIZE)
-    scale = size / max(camera.width, camera.height)
-    cam = camera.resized(max(8, round(camera.width * scale)), max(8, round(camera.height * scale)))
+    cam = scaled_camera(camera, size)
     unseen = orthogonal_views(cam)[1]
     _, frames, _ = inputs.views[0]
 
