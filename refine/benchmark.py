@@ -129,12 +129,16 @@ def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np
         size = case.video.shape[1]
         return refiner.refine(raw, [View(default_camera(size, size), case.video, case.masks)]).vertices
 
+    method.overrides = dict(overrides or {})
     return method
 
 
 METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "static": static_method, "raw": raw_method, "refined": refine_method(),
     "refined_euclidean": refine_method({"geodesic": False}),
+    "refined_raw_anchor": refine_method({"anchor": "raw"}),
+    "refined_lr_x2": refine_method({"lr": 0.005, "lr_rotation": 0.025}),
+    "refined_lr_x4": refine_method({"lr": 0.01, "lr_rotation": 0.05}),
     "refined_silhouette_only": refine_method({"w_perceptual": 0.0}),
     "refined_ssim": refine_method({"w_perceptual": 0.0, "w_ssim": 0.05}),
     "refined_pixel": refine_method({"w_perceptual": 0.0, "w_pixel": 0.05}),

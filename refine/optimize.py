@@ -58,9 +58,10 @@ class RefineConfig:
     anchor: str = "rest"
     """``rest``: the graph deforms the rest mesh, starting from node-wise rigid fits to the raw frames;
     ``raw``: it deforms the raw frames themselves (see :class:`refine.graph.DeformationGraph`)."""
-    lr: float = 0.01
-    """Adam learning rate of node translations (normalised units)."""
-    lr_rotation: float = 0.05
+    lr: float = 0.0025
+    """Adam learning rate of node translations (normalised units). Small on purpose: Adam takes steps of
+    about this size even where one view gives no signal (depth), so a large rate drifts (docs/refinement.md)."""
+    lr_rotation: float = 0.0125
     """Adam learning rate of node rotations (radians)."""
     lr_residual: float = 0.0002
     """Adam learning rate of per-vertex residuals."""

@@ -57,6 +57,17 @@ def test_unknown_method_is_refused(tmp_path):
     assert metrics.CHAMFER_SAMPLES == 50_000
 
 
+def test_refine_variants_are_valid_configs():
+    """Every refinement variant of the benchmark names real RefineConfig fields with valid values."""
+    from refine.optimize import RefineConfig
+
+    variants = {name: m.overrides for name, m in B.METHODS.items() if hasattr(m, "overrides")}
+    assert {"refined", "refined_euclidean", "refined_lr_x4"} <= set(variants)
+    for name, overrides in variants.items():
+        cfg = RefineConfig(**overrides)
+        assert all(getattr(cfg, k) == v for k, v in overrides.items()), name
+
+
 def test_refine_method_improves_the_input_view_on_a_quick_case():
     """The benchmark's refinement method runs on a case and its renders match the input view better than raw."""
     from feedforward.metrics import silhouette_iou
