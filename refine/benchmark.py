@@ -139,6 +139,7 @@ METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "refined_raw_anchor": refine_method({"anchor": "raw"}),
     "refined_lr_x2": refine_method({"lr": 0.005, "lr_rotation": 0.025}),
     "refined_lr_x4": refine_method({"lr": 0.01, "lr_rotation": 0.05}),
+    "refined_wide_reg": refine_method({"regularized_frames": 16}),
     "refined_silhouette_only": refine_method({"w_perceptual": 0.0}),
     "refined_ssim": refine_method({"w_perceptual": 0.0, "w_ssim": 0.05}),
     "refined_pixel": refine_method({"w_perceptual": 0.0, "w_pixel": 0.05}),

@@ -91,6 +91,9 @@ class RefineConfig:
     """Weight of the Laplacian smoothness of the correction (refined - raw)."""
     w_prior: float = 0.0
     """Weight of the squared distance to the feed-forward (raw) frames."""
+    regularized_frames: int = 0
+    """Extra frames per step that get only the regularisers (ARAP, smoothness, prior), no rendering: cheap
+    coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch)."""
     curriculum: float = 0.3
     """Fraction of the iterations over which frames are unlocked in order (0: all from the start)."""
     check_every: int = 10
@@ -114,6 +117,8 @@ class RefineConfig:
             raise InputError(f"refinement size must lie in [16, 1024], got {self.size}")
         if self.frames_per_iter < 1 or self.spp < 1 or self.nodes < 1 or self.node_neighbors < 1:
             raise InputError("frames_per_iter, spp, nodes and node_neighbors must be >= 1")
+        if not 0 <= self.regularized_frames <= 100_000:
+            raise InputError(f"regularized_frames must be in [0, 100000], got {self.regularized_frames}")
         if self.mode not in ("reconstruct", "retarget"):
             raise InputError(f"mode must be 'reconstruct' or 'retarget', got {self.mode!r}")
         try:
@@ -264,7 +269,12 @@ class Refiner:
                 frac = min(1.0, (it + 1) / max(1.0, cfg.curriculum * cfg.iters))
                 unlocked = trainable[:max(min(cfg.frames_per_iter, len(trainable)), int(math.ceil(frac * len(trainable))))]
             batch = np.sort(rng.choice(unlocked, size=min(cfg.frames_per_iter, len(unlocked)), replace=False))
-            terms = self._loss_terms(model, raw_t, batch, targets, num_frames)
+            regularized = batch
+            if cfg.regularized_frames > 0:
+                rest_frames = np.setdiff1d(unlocked, batch)
+                extra = rng.choice(rest_frames, size=min(cfg.regularized_frames, len(rest_frames)), replace=False)
+                regularized = np.union1d(batch, extra)
+            terms = self._loss_terms(model, raw_t, batch, targets, num_frames, regularized)
             total = sum(terms[k] * w for k, w in self._weights().items() if k in terms)
             record = {k: float(v.detach()) for k, v in terms.items()}
             record["total"] = float(total.detach()) if torch.is_tensor(total) else float(total)
@@ -324,10 +334,13 @@ class Refiner:
                 "arap": c.w_arap, "arap_temporal": c.w_arap_temporal, "velocity": c.w_velocity,
                 "acceleration": c.w_acceleration, "laplacian": c.w_laplacian, "prior": c.w_prior}
 
-    def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int):
+    def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int,
+                    regularized: np.ndarray | None = None):
+        """Image terms on the rendered ``batch``; regularisers on ``regularized`` (a superset; default the batch)."""
         cfg = self.config
-        # the batch plus its temporal neighbours (for velocity/acceleration); frame 0 is fixed unless refined
-        ids = np.unique(np.clip(np.concatenate([batch - 1, batch, batch + 1]), 0, num_frames - 1))
+        regularized = batch if regularized is None else regularized
+        # those frames plus their temporal neighbours (for velocity/acceleration); frame 0 is fixed unless refined
+        ids = np.unique(np.clip(np.concatenate([regularized - 1, regularized, regularized + 1]), 0, num_frames - 1))
         ids_t = torch.as_tensor(ids)
         frames = model(raw[ids_t], ids_t)
         if not cfg.refine_frame0 and ids[0] == 0:
@@ -335,6 +348,8 @@ class Refiner:
         where = {int(f): i for i, f in enumerate(ids)}
         b = torch.as_tensor([where[int(f)] for f in batch])
         current = frames[b]
+        reg = frames[torch.as_tensor([where[int(f)] for f in regularized])]
+        reg_raw = raw[torch.as_tensor(regularized)]
         terms = {}
         w = self._weights()
         if targets:
@@ -355,17 +370,19 @@ class Refiner:
                 if values:
                     terms[name] = torch.stack(values).mean()
         if w["arap"] > 0:
-            terms["arap"] = arap_energy(self.arap.rest, current, self.arap.graph).mean()
-        if w["arap_temporal"] > 0 and len(ids) > 1:
-            terms["arap_temporal"] = arap_energy(frames[:-1].detach(), frames[1:], self.arap.graph).mean()
+            terms["arap"] = arap_energy(self.arap.rest, reg, self.arap.graph).mean()
+        consecutive = torch.as_tensor(np.flatnonzero(np.diff(ids) == 1))
+        if w["arap_temporal"] > 0 and len(consecutive):
+            # only pairs of frames t, t + 1 (the evaluated frames can have gaps)
+            terms["arap_temporal"] = arap_energy(frames[consecutive].detach(), frames[consecutive + 1], self.arap.graph).mean()
         if w["velocity"] > 0:
-            terms["velocity"] = _windowed(velocity, frames, ids, batch, 1)
+            terms["velocity"] = _windowed(velocity, frames, ids, regularized, 1)
         if w["acceleration"] > 0:
-            terms["acceleration"] = _windowed(acceleration, frames, ids, batch, 2)
+            terms["acceleration"] = _windowed(acceleration, frames, ids, regularized, 2)
         if w["laplacian"] > 0:
-            terms["laplacian"] = laplacian_smoothness(current - raw[torch.as_tensor(batch)], self.laplacian)
+            terms["laplacian"] = laplacian_smoothness(reg - reg_raw, self.laplacian)
         if w["prior"] > 0:
-            terms["prior"] = prior_deviation(current, raw[torch.as_tensor(batch)])
+            terms["prior"] = prior_deviation(reg, reg_raw)
         return terms
 
 

@@ -112,6 +112,23 @@ def test_refine_retarget_mode_makes_raw_rigid_without_rendering():
     assert edge_length_distortion(v, result.vertices, f) < 0.5 * edge_length_distortion(v, raw, f)
 
 
+def test_regularized_frames_reach_frames_outside_the_batch():
+    """With one frame per step, few steps leave most frames untouched; extra regularised frames (no
+    rendering) reach them all, so the whole sequence gets more rigid."""
+    v, f, c = _sphere(2)
+    rng = np.random.default_rng(1)
+    raw = (v[None] * (1 + rng.normal(0, 0.08, (10, len(v), 1)))).astype(np.float32)
+    raw[0] = v
+    common = dict(iters=6, mode="retarget", nodes=16, w_arap=1.0, frames_per_iter=1, curriculum=0, lr=0.01)
+    plain = Refiner(v, f, c, RefineConfig(**common)).refine(raw, []).vertices
+    wide = Refiner(v, f, c, RefineConfig(regularized_frames=9, **common)).refine(raw, []).vertices
+    per_frame = lambda x: np.array([edge_length_distortion(v, x[t:t + 1], f) for t in range(1, 10)])
+    assert per_frame(wide).max() < per_frame(plain).max()
+    assert edge_length_distortion(v, wide, f) < edge_length_distortion(v, plain, f)
+    with pytest.raises(InputError):
+        RefineConfig(regularized_frames=-1)
+
+
 def test_divergence_guard_restores_best(monkeypatch):
     v, f, c = _sphere(1)
     raw = np.repeat(v[None], 3, axis=0) + 0.01
