@@ -71,7 +71,7 @@ def align_to_frame0(renderer, rest: np.ndarray, camera: Camera, mask: np.ndarray
     init_scale = math.sqrt(max(float(mask.sum()), 1.0) / max(float(a0.sum()), 1.0))
     right, up, forward = camera.basis()
     dist = float(np.linalg.norm(np.subtract(camera.target, camera.position)))
-    pixel = 2 * dist * math.tan(math.radians(camera.fov_deg) / 2) / camera.width
+    pixel = dist / camera.focal_px  # world units per pixel at the target's depth
 
     def centroid(m):
         ys, xs = np.nonzero(m > 0.5)

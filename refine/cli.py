@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from render.console import OneLineParser, add_dataclass_options, make_console, run_cli
-from render.errors import InputError, OutputError
+from render.errors import InputError
 from render.io.export import load_npz
 
 from .optimize import RefineConfig
@@ -135,8 +135,6 @@ def main(argv: list[str]) -> int:
     for path in videos:
         if not Path(path).exists():
             raise InputError(f"video not found: {path}")
-    if Path(command.out).exists() and not command.overwrite:
-        raise OutputError(f"output {command.out} exists; pass --overwrite to replace it")
     console = make_console(command.quiet)
     report = run(videos, mesh, command, rcfg, console)
     line = f"wrote {command.out}: {report['frames']} frames, {report['vertices']:,} vertices"

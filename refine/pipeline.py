@@ -115,13 +115,18 @@ def _decode(path: Path, size: tuple[int, int], fps: float, max_frames: int, trac
                        f"decoding {path.name}"):
         if frame.index >= max_frames:
             raise VideoError(f"{path} has more than --max-frames {max_frames} frames")
-        frames.append((np.clip(frame.rgb, 0, 1) * 255 + 0.5).astype(np.uint8))
-        masks.append((np.clip(frame.mask, 0, 1) * 255 + 0.5).astype(np.uint8))
+        frames.append(_as_uint8(frame.rgb))
+        masks.append(_as_uint8(frame.mask))
     return np.stack(frames), np.stack(masks), float(fps or info.fps)
 
 
 def _as_float(images: np.ndarray) -> np.ndarray:
     return images.astype(np.float32) / 255.0
+
+
+def _as_uint8(values: np.ndarray) -> np.ndarray:
+    """Floats in [0, 1] (clipped) -> rounded uint8, the inverse of :func:`_as_float`."""
+    return (np.clip(values, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 def _resized_float(images: np.ndarray, width: int, height: int, chunk: int = 64) -> np.ndarray:
@@ -237,8 +242,7 @@ def _prepare_masks(frames: np.ndarray, masks: np.ndarray, mode: str, crop_size: 
     if crop_size is not None:
         rgb, m, crop = crop_to_object(rgb, m, crop_size)
         info["crop"] = crop.to_dict()
-    to8 = lambda a: (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)
-    return to8(rgb), to8(m), info
+    return _as_uint8(rgb), _as_uint8(m), info
 
 
 def load_inputs(videos: list[str], mesh_path: str | None, config: CommandConfig, track, console=None) -> Inputs:
@@ -356,7 +360,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT)
         predictor.seed = rcfg.seed
         image = predictor.model.config.image_size
-        cam0, frames0, _ = inputs.views[0]
+        _, frames0, _ = inputs.views[0]
         net_cam = views[0].camera.resized(image, image)
         net_frames = _resized_float(frames0, image, image)
         raw = predictor.predict_normalized(net_frames, aligned, mesh.faces, mesh.colors, net_cam, track=track)
@@ -376,10 +380,9 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
                           "seconds": result.seconds, "history_len": len(result.history), "history": result.history}
         lap("refine")
 
-        metric_views = views
-        metrics = {"raw": image_metrics(renderer, raw, metric_views, rcfg.seed)}
+        metrics = {"raw": image_metrics(renderer, raw, views, rcfg.seed)}
         if refined is not None:
-            metrics["refined"] = image_metrics(renderer, refined, metric_views, rcfg.seed)
+            metrics["refined"] = image_metrics(renderer, refined, views, rcfg.seed)
         lap("metrics")
 
         def to_mesh(vertices: np.ndarray) -> np.ndarray:
@@ -436,8 +439,7 @@ def _write_reference(path: Path, mesh: Mesh) -> None:
     """The reference mesh made from frame 0 (inflated or generated), with its vertex colours."""
     import trimesh
 
-    colors = (np.clip(mesh.colors, 0, 1) * 255 + 0.5).astype(np.uint8)
-    trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colors, process=False).export(path)
+    trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=_as_uint8(mesh.colors), process=False).export(path)
 
 
 def _write_obj_sequence(folder: Path, sequence: MeshSequence) -> None:

@@ -4,7 +4,7 @@ LPIPS (Zhang et al. 2018, eq. 1): d(x, y) = sum_l 1/(H_l W_l) sum_hw || w_l * (f
 f_l unit-normalised along channels. The default backbone here needs no downloaded weights: a fixed
 multi-scale filter bank (colour-opponent channels; Gaussian first and second derivatives at three
 octaves, rectified), so the metric works offline and is deterministic. A learned backbone plugs in
-through :class:`FeatureBackbone`: :func:`load_lpips` builds real LPIPS (VGG-16 features at relu1_2,
+through :class:`FeatureBackbone`: :meth:`LPIPS.from_files` builds real LPIPS (VGG-16 features at relu1_2,
 relu2_2, relu3_3, relu4_3 and relu5_3, LPIPS's input scaling and its learned per-channel weights) from
 weight files a user has locally; nothing is downloaded.
 """
@@ -189,7 +189,7 @@ class LPIPS(torch.nn.Module):
     """LPIPS distance from local weights: ``LPIPS(vgg_path, lin_path)``; without ``lin_path`` the
     channels are weighted uniformly (the "baseline" variant of the LPIPS paper)."""
 
-    def __init__(self, backbone: VGGBackbone, layer_weights: list[torch.Tensor] | None = None):
+    def __init__(self, backbone: FeatureBackbone, layer_weights: list[torch.Tensor] | None = None):
         super().__init__()
         self.backbone = backbone
         self.layer_weights = layer_weights
@@ -209,17 +209,8 @@ def perceptual_from_spec(spec: str | None) -> torch.nn.Module:
     ``lpips:VGG_PATH[,LIN_PATH]``."""
     spec = spec or "filterbank"
     if spec == "filterbank":
-        return _SpecDistance(FilterBankBackbone())
+        return LPIPS(FilterBankBackbone())
     if spec.startswith("lpips:"):
         paths = spec[len("lpips:"):].split(",")
         return LPIPS.from_files(paths[0], paths[1] if len(paths) > 1 and paths[1] else None)
     raise ValueError(f"unknown perceptual backbone {spec!r}: use 'filterbank' or 'lpips:VGG_PATH[,LIN_PATH]'")
-
-
-class _SpecDistance(torch.nn.Module):
-    def __init__(self, backbone: FeatureBackbone):
-        super().__init__()
-        self.backbone = backbone
-
-    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return perceptual_distance(x, y, self.backbone)

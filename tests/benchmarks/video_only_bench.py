@@ -61,6 +61,7 @@ def main() -> None:
         unseen = orthogonal_views(default_camera(128, 128))[1:]
         gt_renderer = Renderer(case.gt.faces, case.gt.colors, RenderConfig(spp=4))
         renderer = Renderer(raw.faces, raw.colors, RenderConfig(spp=4))
+        gt_alpha = {i: gt_renderer.render_numpy(gt[i], unseen, seed=i)[1] for i in range(0, t, 2)}
         rows = {}
         for label, seq in (("static", np.repeat(raw.vertices[:1], t, 0)), ("raw", raw.vertices),
                            ("refined", refined.vertices)):
@@ -68,8 +69,7 @@ def main() -> None:
             ious = []
             for i in range(0, t, 2):
                 _, a = renderer.render_numpy(seq[i], unseen, seed=i)
-                _, g = gt_renderer.render_numpy(gt[i], unseen, seed=i)
-                ious += [metrics.silhouette_iou(a[0, c], g[0, c]) for c in range(len(unseen))]
+                ious += [metrics.silhouette_iou(a[0, c], gt_alpha[i][0, c]) for c in range(len(unseen))]
             rows[label] = {"cd": float(ch["cd"].mean()), "fscore": float(ch["fscore"].mean()),
                            "iou_unseen": float(np.mean(ious))}
         print(json.dumps({"case": name, "frames": t, "inflated_vertices": int(raw.vertices.shape[1]),
