@@ -133,12 +133,21 @@ def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np
     return method
 
 
+_KEY4_X4 = {"keyframe_every": 4, "lr": 0.01, "lr_rotation": 0.05}
+"""Keyframed corrections with the old learning rates (docs/refinement.md, "More optimisation power")."""
+
 METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "static": static_method, "raw": raw_method, "refined": refine_method(),
     "refined_euclidean": refine_method({"geodesic": False}),
     "refined_raw_anchor": refine_method({"anchor": "raw"}),
     "refined_lr_x2": refine_method({"lr": 0.005, "lr_rotation": 0.025}),
     "refined_lr_x4": refine_method({"lr": 0.01, "lr_rotation": 0.05}),
+    "refined_key4": refine_method({"keyframe_every": 4}),
+    "refined_key4_lr_x4": refine_method(_KEY4_X4),
+    "refined_key4_lr_x4_depth1": refine_method({**_KEY4_X4, "w_depth": 1.0}),
+    "refined_key4_lr_x4_depth10": refine_method({**_KEY4_X4, "w_depth": 10.0}),
+    "refined_key4_lr_x4_blur16": refine_method({**_KEY4_X4, "silhouette_blur": "0,2,6,16"}),
+    "refined_key4_lr_x4_sil": refine_method({**_KEY4_X4, "w_perceptual": 0.0}),
     "refined_wide_reg": refine_method({"regularized_frames": 16}),
     "refined_silhouette_only": refine_method({"w_perceptual": 0.0}),
     "refined_ssim": refine_method({"w_perceptual": 0.0, "w_ssim": 0.05}),

@@ -22,6 +22,8 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from regularizers.arap import mesh_edges, rotation_from_covariance
+
 
 def farthest_points(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
     """Indices of ``count`` farthest-point samples (deterministic, from ``start``)."""
@@ -37,8 +39,6 @@ def farthest_points(points: np.ndarray, count: int, start: int = 0) -> np.ndarra
 
 def edge_graph(vertices: np.ndarray, faces: np.ndarray):
     """Sparse symmetric matrix of mesh edge lengths."""
-    from regularizers.arap import mesh_edges
-
     e = mesh_edges(faces)
     length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1) + 1e-12
     n = len(vertices)
@@ -130,15 +130,28 @@ def fit_node_transforms(rest: torch.Tensor, frames: torch.Tensor, weights: Graph
     a = p - c[nb]
     b = q - c2[:, nb]
     cov = torch.zeros(t_count, n, 3, 3, dtype=frames.dtype).index_add(1, nb, w[None, :, None, None] * a[None, :, :, None] * b[..., None, :])
-    cov = cov + 1e-9 * torch.eye(3, dtype=frames.dtype)
-    u, _, vh = torch.linalg.svd(cov)
-    v = vh.transpose(-1, -2)
-    d = torch.ones_like(u[..., 0])
-    d[..., 2] = torch.where(torch.det(v @ u.transpose(-1, -2)) < 0, -1.0, 1.0)
-    rot = v @ (d[..., :, None] * u.transpose(-1, -2))
+    rot = rotation_from_covariance(cov, 1e-9)
     g = rest[torch.as_tensor(weights.nodes)].to(frames.dtype)
     trans = c2 - g[None] - (rot @ (c - g)[None, ..., None])[..., 0]
     return rot, trans
+
+
+def keyframe_basis(num_frames: int, every: int) -> np.ndarray:
+    """Linear interpolation weights [T, K] from keyframes 0, every, 2 * every, ... and the last frame."""
+    if every < 1:
+        raise ValueError(f"keyframe spacing must be >= 1, got {every}")
+    keys = np.unique(np.append(np.arange(0, num_frames, every), num_frames - 1))
+    t = np.arange(num_frames)
+    basis = np.zeros((num_frames, len(keys)), np.float32)
+    right = np.clip(np.searchsorted(keys, t, side="right"), 1, max(1, len(keys) - 1))
+    if len(keys) == 1:
+        basis[:, 0] = 1
+        return basis
+    left = right - 1
+    frac = (t - keys[left]) / (keys[right] - keys[left])
+    basis[t, left] = 1 - frac
+    basis[t, right] += frac
+    return basis
 
 
 class DeformationGraph(torch.nn.Module):
@@ -148,10 +161,16 @@ class DeformationGraph(torch.nn.Module):
     ``anchor="raw"``: the graph deforms each raw frame (x = raw, g = the node's raw position); zero
     parameters give the raw frames exactly. ``anchor="rest"``: the graph deforms the rest mesh and every
     node starts from its best rigid fit to the raw frame (:func:`fit_node_transforms`), so the start is
-    the raw motion made locally rigid: the raw frames' stretching is gone before any image loss acts."""
+    the raw motion made locally rigid: the raw frames' stretching is gone before any image loss acts.
+
+    ``keyframe_every`` = s > 0: the node corrections live on keyframes (frames 0, s, 2s, ..., and the last)
+    and are interpolated linearly in between (``rotation``/``translation`` [K, N, 3]); every step then moves
+    all the frames near the ones it renders, and the correction is smooth in time. The rest anchor's
+    starting fits stay per frame."""
 
     def __init__(self, weights: GraphWeights, num_frames: int, num_vertices: int, residuals: bool = True,
-                 anchor: str = "raw", rest: np.ndarray | None = None, raw: np.ndarray | None = None):
+                 anchor: str = "raw", rest: np.ndarray | None = None, raw: np.ndarray | None = None,
+                 keyframe_every: int = 0):
         super().__init__()
         if anchor not in ("raw", "rest"):
             raise ValueError(f"anchor must be 'raw' or 'rest', got {anchor!r}")
@@ -168,8 +187,12 @@ class DeformationGraph(torch.nn.Module):
             self.register_buffer("rest", rest_t)
             self.register_buffer("rotation0", rot0.float())
             self.register_buffer("translation0", trans0.float())
-        self.rotation = torch.nn.Parameter(torch.zeros(num_frames, n, 3))
-        self.translation = torch.nn.Parameter(torch.zeros(num_frames, n, 3))
+        self.keyframed = keyframe_every > 0
+        if self.keyframed:
+            self.register_buffer("basis", torch.as_tensor(keyframe_basis(num_frames, keyframe_every)))
+        count = self.basis.shape[1] if self.keyframed else num_frames
+        self.rotation = torch.nn.Parameter(torch.zeros(count, n, 3))
+        self.translation = torch.nn.Parameter(torch.zeros(count, n, 3))
         self.residual = torch.nn.Parameter(torch.zeros(num_frames, num_vertices, 3)) if residuals else None
 
     @property
@@ -181,8 +204,13 @@ class DeformationGraph(torch.nn.Module):
         from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
         b = raw.shape[0]
-        rot = axis_angle_to_rotation_matrix(self.rotation[frames].reshape(-1, 3)).reshape(b, -1, 3, 3)
-        trans = self.translation[frames]
+        if self.keyframed:
+            basis = self.basis[frames]  # [B, K]
+            rotation = torch.einsum("bk,knc->bnc", basis, self.rotation)
+            trans = torch.einsum("bk,knc->bnc", basis, self.translation)
+        else:
+            rotation, trans = self.rotation[frames], self.translation[frames]
+        rot = axis_angle_to_rotation_matrix(rotation.reshape(-1, 3)).reshape(b, -1, 3, 3)
         if self.anchor == "rest":
             rot = rot @ self.rotation0[frames]
             trans = trans + self.translation0[frames]

@@ -35,6 +35,12 @@ from render.camera import Camera
 from render.errors import InputError
 
 from .graph import DeformationGraph, graph_weights
+from .vector_adam import VectorAdam
+
+
+LONG_CLIP_FRAMES = 64
+"""Clips longer than this get ``AUTO_REGULARIZED_FRAMES`` regularised-only frames per step by default."""
+AUTO_REGULARIZED_FRAMES = 16
 
 
 @dataclass
@@ -55,6 +61,9 @@ class RefineConfig:
     """Geodesic (surface) node weights; False: Euclidean (ties parts that touch at rest)."""
     residuals: bool = True
     """Per-vertex residuals on top of the graph."""
+    keyframe_every: int = 0
+    """Node corrections on keyframes this many frames apart, linearly interpolated between (every step
+    then moves the frames near the rendered ones too); 0: one correction per frame."""
     anchor: str = "rest"
     """``rest``: the graph deforms the rest mesh, starting from node-wise rigid fits to the raw frames;
     ``raw``: it deforms the raw frames themselves (see :class:`refine.graph.DeformationGraph`)."""
@@ -65,6 +74,9 @@ class RefineConfig:
     """Adam learning rate of node rotations (radians)."""
     lr_residual: float = 0.0002
     """Adam learning rate of per-vertex residuals."""
+    optimizer: str = "adam"
+    """``adam`` (per-coordinate) or ``vector_adam`` (one second moment per 3-vector: a weak gradient
+    component, such as depth seen from one camera, takes a small step; refine/vector_adam.py)."""
     w_silhouette: float = 1.0
     """Weight of the silhouette loss."""
     silhouette_kind: str = "mse"
@@ -91,9 +103,13 @@ class RefineConfig:
     """Weight of the Laplacian smoothness of the correction (refined - raw)."""
     w_prior: float = 0.0
     """Weight of the squared distance to the feed-forward (raw) frames."""
-    regularized_frames: int = 0
+    w_depth: float = 0.0
+    """Weight of the squared correction (refined - raw) along each vertex's view ray, the direction one
+    camera cannot see (with several views, the smallest over the views). Applies to the rendered frames."""
+    regularized_frames: int = -1
     """Extra frames per step that get only the regularisers (ARAP, smoothness, prior), no rendering: cheap
-    coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch)."""
+    coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch; -1, auto:
+    16 on clips longer than 64 frames, else 0; measured in docs/refinement.md)."""
     curriculum: float = 0.3
     """Fraction of the iterations over which frames are unlocked in order (0: all from the start)."""
     check_every: int = 10
@@ -117,8 +133,10 @@ class RefineConfig:
             raise InputError(f"refinement size must lie in [16, 1024], got {self.size}")
         if self.frames_per_iter < 1 or self.spp < 1 or self.nodes < 1 or self.node_neighbors < 1:
             raise InputError("frames_per_iter, spp, nodes and node_neighbors must be >= 1")
-        if not 0 <= self.regularized_frames <= 100_000:
-            raise InputError(f"regularized_frames must be in [0, 100000], got {self.regularized_frames}")
+        if not 0 <= self.keyframe_every <= 100_000:
+            raise InputError(f"keyframe_every must be in [0, 100000], got {self.keyframe_every}")
+        if not -1 <= self.regularized_frames <= 100_000:
+            raise InputError(f"regularized_frames must be -1 (auto) or in [0, 100000], got {self.regularized_frames}")
         if self.mode not in ("reconstruct", "retarget"):
             raise InputError(f"mode must be 'reconstruct' or 'retarget', got {self.mode!r}")
         try:
@@ -134,11 +152,19 @@ class RefineConfig:
             for path in filter(None, spec[len("lpips:"):].split(",")):
                 if not Path(path).is_file():
                     raise InputError(f"perceptual weights not found: {path}")
+        if self.optimizer not in ("adam", "vector_adam"):
+            raise InputError(f"optimizer must be 'adam' or 'vector_adam', got {self.optimizer!r}")
         if self.silhouette_kind not in ("mse", "iou"):
             raise InputError(f"silhouette_kind must be 'mse' or 'iou', got {self.silhouette_kind!r}")
         for name, value in asdict(self).items():
             if name.startswith(("w_", "lr")) and not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be finite and >= 0, got {value}")
+
+    def extra_frames(self, num_frames: int) -> int:
+        """Regularised-only frames per step for a clip of ``num_frames`` (resolves ``regularized_frames=-1``)."""
+        if self.regularized_frames >= 0:
+            return self.regularized_frames
+        return AUTO_REGULARIZED_FRAMES if num_frames > LONG_CLIP_FRAMES else 0
 
     @property
     def blur_sigmas(self) -> list[float]:
@@ -246,13 +272,15 @@ class Refiner:
 
         torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)
-        model = DeformationGraph(self.weights, num_frames, len(self.rest), cfg.residuals, cfg.anchor, self.rest, raw)
+        model = DeformationGraph(self.weights, num_frames, len(self.rest), cfg.residuals, cfg.anchor, self.rest, raw,
+                                 cfg.keyframe_every)
         raw_t = torch.as_tensor(raw)
         groups = [{"params": [model.translation], "lr": cfg.lr}, {"params": [model.rotation], "lr": cfg.lr_rotation}]
         if model.residual is not None:
             groups.append({"params": [model.residual], "lr": cfg.lr_residual})
-        optimizer = torch.optim.Adam(groups)
+        optimizer = VectorAdam(groups) if cfg.optimizer == "vector_adam" else torch.optim.Adam(groups)
         base_lrs = [g["lr"] for g in groups]
+        extra_frames = cfg.extra_frames(num_frames)
         lr_scale = 1.0
 
         history: list[dict] = []
@@ -270,9 +298,9 @@ class Refiner:
                 unlocked = trainable[:max(min(cfg.frames_per_iter, len(trainable)), int(math.ceil(frac * len(trainable))))]
             batch = np.sort(rng.choice(unlocked, size=min(cfg.frames_per_iter, len(unlocked)), replace=False))
             regularized = batch
-            if cfg.regularized_frames > 0:
+            if extra_frames > 0:
                 rest_frames = np.setdiff1d(unlocked, batch)
-                extra = rng.choice(rest_frames, size=min(cfg.regularized_frames, len(rest_frames)), replace=False)
+                extra = rng.choice(rest_frames, size=min(extra_frames, len(rest_frames)), replace=False)
                 regularized = np.union1d(batch, extra)
             terms = self._loss_terms(model, raw_t, batch, targets, num_frames, regularized)
             total = sum(terms[k] * w for k, w in self._weights().items() if k in terms)
@@ -332,7 +360,8 @@ class Refiner:
         c = self.config
         return {"silhouette": c.w_silhouette, "perceptual": c.w_perceptual, "pixel": c.w_pixel, "ssim": c.w_ssim,
                 "arap": c.w_arap, "arap_temporal": c.w_arap_temporal, "velocity": c.w_velocity,
-                "acceleration": c.w_acceleration, "laplacian": c.w_laplacian, "prior": c.w_prior}
+                "acceleration": c.w_acceleration, "laplacian": c.w_laplacian, "prior": c.w_prior,
+                "depth": c.w_depth}
 
     def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int,
                     regularized: np.ndarray | None = None):
@@ -366,6 +395,9 @@ class Refiner:
                 if w["ssim"] > 0:
                     ssim.append(ssim_loss(rgb, rgb_target[bt]))
             terms["silhouette"] = torch.stack(sil).mean()
+            if w["depth"] > 0:
+                terms["depth"] = _along_rays(current - raw[torch.as_tensor(batch)], raw[torch.as_tensor(batch)],
+                                             [camera for camera, _, _ in targets])
             for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim)):
                 if values:
                     terms[name] = torch.stack(values).mean()
@@ -384,6 +416,17 @@ class Refiner:
         if w["prior"] > 0:
             terms["prior"] = prior_deviation(reg, reg_raw)
         return terms
+
+
+def _along_rays(correction: torch.Tensor, points: torch.Tensor, cameras: list[Camera]) -> torch.Tensor:
+    """Mean squared component of ``correction`` [B, V, 3] along the view rays through ``points`` [B, V, 3],
+    per vertex the smallest over the ``cameras`` (a direction another view sees is not penalised)."""
+    parts = []
+    for camera in cameras:
+        ray = points.detach() - torch.as_tensor(np.asarray(camera.position, np.float32))
+        ray = ray / ray.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        parts.append((correction * ray).sum(-1) ** 2)
+    return torch.stack(parts).min(0).values.mean()
 
 
 def _windowed(fn, frames: torch.Tensor, ids: np.ndarray, batch: np.ndarray, order: int) -> torch.Tensor:

@@ -89,8 +89,15 @@ def procrustes_rotations(reference: torch.Tensor, deformed: torch.Tensor, graph:
     batch = deformed.shape[:-2]
     cov = deformed.new_zeros(batch + (graph.num_vertices, 3, 3))
     cov = cov.index_add(-3, graph.edges[:, 0], outer.expand(batch + outer.shape[-3:]))
-    # tiny isotropic term: vertices with a degenerate one-ring get the identity, not an arbitrary rotation
-    cov = cov + 1e-12 * torch.eye(3, dtype=cov.dtype, device=cov.device)
+    return rotation_from_covariance(cov, 1e-12)
+
+
+def rotation_from_covariance(cov: torch.Tensor, eps: float) -> torch.Tensor:
+    """The Procrustes rotation of a covariance S = sum w a b^T (R a ~ b): S + eps I = U S V^T, R = V D U^T,
+    D = diag(1, 1, det(V U^T)) (a rotation, never a reflection). Shape: [..., 3, 3] -> [..., 3, 3].
+
+    The tiny isotropic ``eps`` gives a degenerate covariance the identity, not an arbitrary rotation."""
+    cov = cov + eps * torch.eye(3, dtype=cov.dtype, device=cov.device)
     u, _, vh = torch.linalg.svd(cov)
     v = vh.transpose(-1, -2)
     det = torch.det(v @ u.transpose(-1, -2))

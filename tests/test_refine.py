@@ -6,7 +6,7 @@ import torch
 import trimesh
 
 from refine.align import Similarity, align_to_frame0, frame0_iou
-from refine.graph import DeformationGraph, farthest_points, fit_node_transforms, graph_weights
+from refine.graph import DeformationGraph, farthest_points, fit_node_transforms, graph_weights, keyframe_basis
 from refine.optimize import RefineConfig, Refiner, View
 from feedforward.metrics import edge_length_distortion
 from render.camera import default_camera
@@ -83,8 +83,39 @@ def test_graph_gradcheck():
     assert torch.autograd.gradcheck(fn, (rot, trans))
 
 
-def test_refine_recovers_translated_frames():
-    """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion."""
+def test_keyframe_basis_interpolates_linearly():
+    b = keyframe_basis(10, 4)  # keys 0, 4, 8, 9
+    assert b.shape == (10, 4) and np.allclose(b.sum(1), 1)
+    keys = np.array([0, 4, 8, 9])
+    assert np.allclose(b[keys], np.eye(4))
+    assert np.allclose(b @ keys, np.arange(10))  # a linear function of time is reproduced exactly
+    assert np.allclose(keyframe_basis(5, 1), np.eye(5)) and np.allclose(keyframe_basis(1, 4), 1)
+    with pytest.raises(ValueError):
+        keyframe_basis(5, 0)
+
+
+def test_keyframed_graph_interpolates_and_gradchecks():
+    v, f, _ = _sphere(1)
+    w = graph_weights(v, f, num_nodes=8)
+    raw = torch.as_tensor(v, dtype=torch.float64)[None].repeat(5, 1, 1)
+    g = DeformationGraph(w, 5, len(v), residuals=False, anchor="raw", keyframe_every=4).double()
+    assert g.translation.shape == (2, g.num_nodes, 3)  # keyframes 0 and 4
+    frames = torch.arange(5)
+    assert torch.allclose(g(raw, frames), raw)  # zero corrections: the raw frames
+    with torch.no_grad():
+        g.translation[1] = torch.tensor([0.08, 0.0, 0.0])
+    moved = g(raw, frames) - raw
+    assert torch.allclose(moved[..., 0], (0.02 * frames.double())[:, None].expand(5, len(v)))
+    rot = (torch.randn(2, g.num_nodes, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
+    trans = (torch.randn(2, g.num_nodes, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
+    fn = lambda r, t: torch.func.functional_call(g, {"rotation": r, "translation": t}, (raw[:3], frames[[1, 2, 4]]))
+    assert torch.autograd.gradcheck(fn, (rot, trans))
+
+
+@pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}])
+def test_refine_recovers_translated_frames(options):
+    """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
+    (per-frame or keyframed corrections, Adam or VectorAdam)."""
     v, f, c = _sphere(2)
     gt = np.stack([v, v + [0.06, 0.0, 0.0], v + [0.0, -0.06, 0.0]]).astype(np.float32)
     cam = default_camera(48, 48)
@@ -93,7 +124,7 @@ def test_refine_recovers_translated_frames():
     rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
     raw = np.repeat(v[None], 3, axis=0)
     cfg = RefineConfig(iters=40, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, w_perceptual=0.0,
-                       w_acceleration=0.0)
+                       w_acceleration=0.0, **options)
     result = Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])])
     before = np.linalg.norm(raw - gt, axis=-1)[1:].mean()
     after = np.linalg.norm(result.vertices - gt, axis=-1)[1:].mean()
@@ -126,7 +157,9 @@ def test_regularized_frames_reach_frames_outside_the_batch():
     assert per_frame(wide).max() < per_frame(plain).max()
     assert edge_length_distortion(v, wide, f) < edge_length_distortion(v, plain, f)
     with pytest.raises(InputError):
-        RefineConfig(regularized_frames=-1)
+        RefineConfig(regularized_frames=-2)
+    auto = RefineConfig()  # -1: 16 extra frames on long clips only
+    assert auto.extra_frames(32) == 0 and auto.extra_frames(160) == 16 and RefineConfig(regularized_frames=3).extra_frames(160) == 3
 
 
 def test_divergence_guard_restores_best(monkeypatch):
@@ -162,6 +195,10 @@ def test_refine_config_and_input_errors():
         RefineConfig(w_arap=float("nan"))
     with pytest.raises(InputError):
         RefineConfig(mode="other")
+    with pytest.raises(InputError):
+        RefineConfig(optimizer="sgd")
+    with pytest.raises(InputError):
+        RefineConfig(keyframe_every=-1)
     refiner = Refiner(v, f, c, RefineConfig(iters=2))
     with pytest.raises(InputError):
         refiner.refine(np.zeros((2, 5, 3)), [])
@@ -199,3 +236,18 @@ def test_early_stopping_ends_a_stalled_run():
     cfg = RefineConfig(iters=200, mode="retarget", nodes=8, curriculum=0, check_every=5, early_stop_patience=2)
     result = Refiner(v, f, c, cfg).refine(raw, [])
     assert result.stopped == "early stop" and len(result.history) < 200
+
+
+def test_depth_term_penalises_only_what_no_view_sees():
+    from refine.optimize import _along_rays
+
+    front = default_camera(32, 32)  # at +Z looking at the origin
+    side = front.orbit(90.0)
+    points = torch.zeros(1, 2, 3)
+    along_z = torch.tensor([[[0.0, 0.0, 0.1], [0.0, 0.0, 0.1]]])
+    along_x = torch.tensor([[[0.1, 0.0, 0.0], [0.1, 0.0, 0.0]]])
+    assert _along_rays(along_z, points, [front]).item() == pytest.approx(0.01, rel=1e-5)
+    assert _along_rays(along_x, points, [front]).item() == pytest.approx(0.0, abs=1e-12)
+    assert _along_rays(along_z, points, [front, side]).item() == pytest.approx(0.0, abs=1e-10)  # the side view sees z
+    corr = (torch.randn(1, 2, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda c: _along_rays(c, points.double(), [front]), (corr,))

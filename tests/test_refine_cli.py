@@ -194,6 +194,8 @@ def test_bad_input_one_line_and_exit_2(tiny, tmp_path, capsys, argv, message):
 def test_memory_estimate_refuses_absurd_jobs():
     assert estimate_memory_gb(12, 5_000, 256, 128, 200) < 2
     assert estimate_memory_gb(1000, 200_000, 256, 128, 200) > 16
+    # the regularised-only frames of long clips add their measured cost
+    assert estimate_memory_gb(160, 200_000, 256, 128, 200, 16) > estimate_memory_gb(160, 200_000, 256, 128, 200) + 1.5
 
 
 def test_help_documents_every_option():
