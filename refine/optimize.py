@@ -8,8 +8,9 @@ residuals). Each iteration renders a mini-batch of frames from every input view 
   + w_arap * ARAP(rest -> frame) + w_arap_t * ARAP(frame t-1 -> t)                  rigidity ("ARAP rotation")
   + w_vel * velocity + w_acc * acceleration + w_lap * Laplacian(correction)         smoothness
   + w_prior * |frame - raw|^2                                                       feed-forward prior
+  + w_depth * (correction . view ray)^2 + w_chamfer * 2D chamfer(projection, mask)  optional (off)
 
-with Adam, a cosine learning-rate schedule, a curriculum that unlocks frames in order, a divergence
+with Adam (or VectorAdam), a cosine learning-rate schedule, a curriculum that unlocks frames in order, a divergence
 guard (a non-finite loss, or a smoothed loss that keeps rising, restores the best iterate and halves the
 learning rate) and early stopping. In ``retarget`` mode (the mesh is not the object in the video) the
 image terms are off and the stage only makes the raw motion rigid and smooth.
@@ -28,8 +29,8 @@ import numpy as np
 import torch
 
 from regularizers.arap import ARAPLoss, arap_energy
-from regularizers.losses import (acceleration, laplacian_smoothness, multiscale_silhouette_loss, pixel_loss, prior_deviation,
-                                 ssim_loss, uniform_laplacian, velocity)
+from regularizers.losses import (acceleration, laplacian_smoothness, mask_distance, multiscale_silhouette_loss, pixel_loss,
+                                 prior_deviation, projected_silhouette_chamfer, ssim_loss, uniform_laplacian, velocity)
 from regularizers.perceptual import perceptual_from_spec
 from render.camera import Camera
 from render.errors import InputError
@@ -103,6 +104,9 @@ class RefineConfig:
     """Weight of the Laplacian smoothness of the correction (refined - raw)."""
     w_prior: float = 0.0
     """Weight of the squared distance to the feed-forward (raw) frames."""
+    w_chamfer: float = 0.0
+    """Weight of the two-sided 2D chamfer between the projected vertices and the input silhouette (a
+    long-range silhouette term: a target region far from every part still pulls the nearest vertices)."""
     w_depth: float = 0.0
     """Weight of the squared correction (refined - raw) along each vertex's view ray, the direction one
     camera cannot see (with several views, the smallest over the views). Applies to the rendered frames."""
@@ -243,8 +247,10 @@ class Refiner:
                 raise InputError(f"a view has {len(view.frames)} frames, the raw sequence {num_frames}")
             camera = scaled_camera(view.camera, self.config.size)
             w, h = camera.width, camera.height
-            out.append((camera, torch.as_tensor(_resize(view.frames, w, h)), torch.as_tensor(_resize(view.masks, w, h))))
-        sizes = {(c.width, c.height) for c, _, _ in out}
+            masks = _resize(view.masks, w, h)
+            distance = torch.as_tensor(mask_distance(masks)) if self.config.w_chamfer > 0 else None
+            out.append((camera, torch.as_tensor(_resize(view.frames, w, h)), torch.as_tensor(masks), distance))
+        sizes = {(c.width, c.height) for c, *_ in out}
         if len(sizes) > 1:
             raise InputError(f"input views must share an aspect ratio, got sizes {sorted(sizes)}")
         return out
@@ -361,7 +367,7 @@ class Refiner:
         return {"silhouette": c.w_silhouette, "perceptual": c.w_perceptual, "pixel": c.w_pixel, "ssim": c.w_ssim,
                 "arap": c.w_arap, "arap_temporal": c.w_arap_temporal, "velocity": c.w_velocity,
                 "acceleration": c.w_acceleration, "laplacian": c.w_laplacian, "prior": c.w_prior,
-                "depth": c.w_depth}
+                "depth": c.w_depth, "chamfer": c.w_chamfer}
 
     def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int,
                     regularized: np.ndarray | None = None):
@@ -382,8 +388,8 @@ class Refiner:
         terms = {}
         w = self._weights()
         if targets:
-            sil, perc, pix, ssim = [], [], [], []
-            for camera, rgb_target, mask_target in targets:
+            sil, perc, pix, ssim, chamfer = [], [], [], [], []
+            for camera, rgb_target, mask_target, distance in targets:
                 out = self.renderer.render(current, [camera])
                 rgb, alpha = out.rgb[:, 0], out.alpha[:, 0]
                 bt = torch.as_tensor(batch)
@@ -394,11 +400,14 @@ class Refiner:
                     pix.append(pixel_loss(rgb, rgb_target[bt]))
                 if w["ssim"] > 0:
                     ssim.append(ssim_loss(rgb, rgb_target[bt]))
+                if w["chamfer"] > 0:
+                    uv, _ = camera.project(current)
+                    chamfer.append(projected_silhouette_chamfer(uv, mask_target[bt], distance[bt]))
             terms["silhouette"] = torch.stack(sil).mean()
             if w["depth"] > 0:
                 terms["depth"] = _along_rays(current - raw[torch.as_tensor(batch)], raw[torch.as_tensor(batch)],
-                                             [camera for camera, _, _ in targets])
-            for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim)):
+                                             [camera for camera, *_ in targets])
+            for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim), ("chamfer", chamfer)):
                 if values:
                     terms[name] = torch.stack(values).mean()
         if w["arap"] > 0:

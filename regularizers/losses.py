@@ -44,6 +44,51 @@ def multiscale_silhouette_loss(alpha: torch.Tensor, target: torch.Tensor, sigmas
     return total / max(1, len(sigmas))
 
 
+def mask_distance(mask: np.ndarray) -> np.ndarray:
+    """Euclidean distance in pixels from every pixel to the nearest foreground pixel (mask > 0.5).
+    Shape: [..., H, W] -> [..., H, W] float32 (an empty mask gives the image diagonal everywhere)."""
+    from scipy.ndimage import distance_transform_edt
+
+    mask = np.asarray(mask) > 0.5
+    out = np.empty(mask.shape, np.float32)
+    flat, res = mask.reshape(-1, *mask.shape[-2:]), out.reshape(-1, *mask.shape[-2:])
+    for i, m in enumerate(flat):
+        res[i] = distance_transform_edt(~m) if m.any() else math.hypot(*m.shape)
+    return out
+
+
+def projected_silhouette_chamfer(uv: torch.Tensor, mask: torch.Tensor, distance: torch.Tensor,
+                                 samples: int = 512, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Two-sided 2D chamfer between projected vertices and the target silhouette, in units of the image's
+    longer side (squared). A long-range silhouette term: unlike coverage losses, a target region far from
+    every rendered part still pulls the nearest vertices towards it.
+
+    - vertices -> mask: the squared distance ``distance`` (from :func:`mask_distance`) at each projected
+      vertex, bilinearly interpolated (zero inside the mask);
+    - mask -> vertices: for up to ``samples`` random foreground pixels per frame, the squared distance to
+      the nearest projected vertex.
+
+    Shape: uv [B, V, 2] pixel coordinates (u = column, v = row, centres at +0.5), mask and distance
+    [B, H, W] -> scalar. Occlusion is ignored: the silhouette is the union of all projected geometry."""
+    b, h, w = mask.shape
+    scale = float(max(h, w))
+    grid = torch.stack([uv[..., 0] / w * 2 - 1, uv[..., 1] / h * 2 - 1], -1)[:, :, None]  # [B, V, 1, 2]
+    d = torch.nn.functional.grid_sample(distance[:, None].to(uv), grid, mode="bilinear", padding_mode="border",
+                                        align_corners=False)[:, 0, :, 0]  # [B, V]
+    outside = (d / scale) ** 2
+    inside = []
+    for i in range(b):
+        pix = torch.nonzero(mask[i] > 0.5)
+        if len(pix) == 0:
+            continue
+        if len(pix) > samples:
+            pix = pix[torch.randperm(len(pix), generator=generator)[:samples]]
+        centres = torch.stack([pix[:, 1], pix[:, 0]], -1).to(uv) + 0.5  # (u, v)
+        inside.append((torch.cdist(centres, uv[i]).min(1).values / scale).pow(2).mean())
+    towards = torch.stack(inside).mean() if inside else uv.new_zeros(())
+    return outside.mean() + towards
+
+
 def pixel_loss(rgb: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> torch.Tensor:
     if kind == "l1":
         return (rgb - target).abs().mean()

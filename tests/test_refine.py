@@ -112,10 +112,10 @@ def test_keyframed_graph_interpolates_and_gradchecks():
     assert torch.autograd.gradcheck(fn, (rot, trans))
 
 
-@pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}])
+@pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}, {"w_chamfer": 1.0, "w_depth": 1.0}])
 def test_refine_recovers_translated_frames(options):
     """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
-    (per-frame or keyframed corrections, Adam or VectorAdam)."""
+    (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms)."""
     v, f, c = _sphere(2)
     gt = np.stack([v, v + [0.06, 0.0, 0.0], v + [0.0, -0.06, 0.0]]).astype(np.float32)
     cam = default_camera(48, 48)

@@ -265,3 +265,38 @@ def test_multiscale_silhouette_widens_the_basin():
 
     assert abs(grad((0.0,))) < 1e-6
     assert grad((0.0, 6.0)) < -1e-4
+
+
+def test_mask_distance_matches_brute_force():
+    from regularizers.losses import mask_distance
+
+    rng = np.random.default_rng(3)
+    mask = (rng.uniform(size=(2, 9, 11)) > 0.85).astype(np.float32)
+    mask[1] = 0
+    dist = mask_distance(mask)
+    ys, xs = np.nonzero(mask[0] > 0.5)
+    yy, xx = np.mgrid[:9, :11]
+    naive = np.sqrt((yy[..., None] - ys) ** 2 + (xx[..., None] - xs) ** 2).min(-1)
+    assert np.allclose(dist[0], naive)
+    assert np.allclose(dist[1], np.hypot(9, 11))  # empty mask: the diagonal, no crash
+
+
+def test_projected_silhouette_chamfer_pulls_both_ways_and_gradchecks():
+    from regularizers.losses import mask_distance, projected_silhouette_chamfer
+
+    mask = np.zeros((1, 20, 20), np.float32)
+    mask[0, 5:15, 5:8] = 1  # a bar on the left
+    mask[0, 5:8, 12:18] = 1  # and an arm off to the right that no vertex covers
+    m, d = torch.as_tensor(mask), torch.as_tensor(mask_distance(mask))
+    uv = torch.tensor([[[6.5, 6.5], [6.5, 13.5], [9.5, 10.0]]], dtype=torch.float64, requires_grad=True)
+    loss = projected_silhouette_chamfer(uv, m, d, samples=10_000)
+    loss.backward()
+    # the vertex outside the mask (u = 9.5) is pulled left towards the bar or right towards the arm;
+    # the arm's pixels pull their nearest vertex (the third) to the right
+    assert uv.grad[0, 2, 0] < 0  # descent moves u up: towards the uncovered arm
+    inside = torch.tensor([[[6.5, 6.5], [6.5, 13.5], [15.0, 6.5]]], dtype=torch.float64)
+    assert projected_silhouette_chamfer(inside, m, d, 10_000) < loss.detach()
+    g = torch.Generator().manual_seed(0)
+    uv0 = (torch.rand(1, 6, 2, dtype=torch.float64) * 16 + 2).requires_grad_(True)
+    fn = lambda x: projected_silhouette_chamfer(x, m, d.double(), samples=10_000)
+    assert torch.autograd.gradcheck(fn, (uv0,), atol=1e-5)
