@@ -109,7 +109,8 @@ class RefineConfig:
     long-range silhouette term: a target region far from every part still pulls the nearest vertices)."""
     w_depth: float = 0.0
     """Weight of the squared correction (refined - raw) along each vertex's view ray, the direction one
-    camera cannot see (with several views, the smallest over the views). Applies to the rendered frames."""
+    camera cannot see (with several views, the smallest over the views: a heuristic). Applies to the
+    rendered frames."""
     regularized_frames: int = -1
     """Extra frames per step that get only the regularisers (ARAP, smoothness, prior), no rendering: cheap
     coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch; -1, auto:
@@ -131,6 +132,10 @@ class RefineConfig:
     """Mitsuba variant override."""
 
     def __post_init__(self):
+        for name in ("iters", "frames_per_iter", "spp", "nodes", "node_neighbors", "keyframe_every", "regularized_frames"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise InputError(f"{name} must be an integer, got {value!r}")
         if self.iters < 0 or self.iters > 100_000:
             raise InputError(f"iters must lie in [0, 100000], got {self.iters}")
         if not 16 <= self.size <= 1024:
@@ -166,9 +171,9 @@ class RefineConfig:
 
     def extra_frames(self, num_frames: int) -> int:
         """Regularised-only frames per step for a clip of ``num_frames`` (resolves ``regularized_frames=-1``)."""
-        if self.regularized_frames >= 0:
-            return self.regularized_frames
-        return AUTO_REGULARIZED_FRAMES if num_frames > LONG_CLIP_FRAMES else 0
+        wanted = self.regularized_frames if self.regularized_frames >= 0 else (
+            AUTO_REGULARIZED_FRAMES if num_frames > LONG_CLIP_FRAMES else 0)
+        return min(wanted, max(0, num_frames - self.frames_per_iter))  # no more than the frames outside a batch
 
     @property
     def blur_sigmas(self) -> list[float]:
@@ -389,10 +394,10 @@ class Refiner:
         w = self._weights()
         if targets:
             sil, perc, pix, ssim, chamfer = [], [], [], [], []
+            bt = torch.as_tensor(batch)
             for camera, rgb_target, mask_target, distance in targets:
                 out = self.renderer.render(current, [camera])
                 rgb, alpha = out.rgb[:, 0], out.alpha[:, 0]
-                bt = torch.as_tensor(batch)
                 sil.append(multiscale_silhouette_loss(alpha, mask_target[bt], self._sigmas, cfg.silhouette_kind))
                 if w["perceptual"] > 0:
                     perc.append(self._perceptual(rgb.permute(0, 3, 1, 2), rgb_target[bt].permute(0, 3, 1, 2)).mean())
@@ -405,8 +410,7 @@ class Refiner:
                     chamfer.append(projected_silhouette_chamfer(uv, mask_target[bt], distance[bt]))
             terms["silhouette"] = torch.stack(sil).mean()
             if w["depth"] > 0:
-                terms["depth"] = _along_rays(current - raw[torch.as_tensor(batch)], raw[torch.as_tensor(batch)],
-                                             [camera for camera, *_ in targets])
+                terms["depth"] = _along_rays(current - raw[bt], raw[bt], [camera for camera, *_ in targets])
             for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim), ("chamfer", chamfer)):
                 if values:
                     terms[name] = torch.stack(values).mean()
@@ -429,10 +433,12 @@ class Refiner:
 
 def _along_rays(correction: torch.Tensor, points: torch.Tensor, cameras: list[Camera]) -> torch.Tensor:
     """Mean squared component of ``correction`` [B, V, 3] along the view rays through ``points`` [B, V, 3],
-    per vertex the smallest over the ``cameras`` (a direction another view sees is not penalised)."""
+    per vertex the smallest over the ``cameras``. With one view this is exactly the unseen direction; with
+    several it is a heuristic: a correction along another view's image plane is free, but one between the
+    rays (which triangulation would see) is still partly penalised."""
     parts = []
     for camera in cameras:
-        ray = points.detach() - torch.as_tensor(np.asarray(camera.position, np.float32))
+        ray = points.detach() - torch.as_tensor(camera.position, dtype=points.dtype, device=points.device)
         ray = ray / ray.norm(dim=-1, keepdim=True).clamp_min(1e-8)
         parts.append((correction * ray).sum(-1) ** 2)
     return torch.stack(parts).min(0).values.mean()

@@ -399,7 +399,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         report = {
             "inputs": {"videos": [str(v) for v in videos], "mesh": str(mesh_path) if mesh_path else None,
                        "camera": config.camera, "mesh_source": inputs.mesh_source, "masks": inputs.masks},
-            "command": asdict(config), "refine": asdict(rcfg),
+            "command": asdict(config), "refine": {**asdict(rcfg), "regularized_frames_used": rcfg.extra_frames(num_frames)},
             "frames": num_frames, "vertices": num_vertices, "faces": int(len(mesh.faces)), "fps": inputs.fps,
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),

@@ -25,8 +25,8 @@ class VectorAdam(torch.optim.Optimizer):
 
     def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
                  vector_dim: int = 3):
-        if not lr >= 0 or not eps >= 0 or not all(0 <= b < 1 for b in betas):
-            raise ValueError(f"invalid VectorAdam settings lr={lr}, betas={betas}, eps={eps}")
+        if not lr >= 0 or not eps >= 0 or not all(0 <= b < 1 for b in betas) or vector_dim < 1:
+            raise ValueError(f"invalid VectorAdam settings lr={lr}, betas={betas}, eps={eps}, vector_dim={vector_dim}")
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps, vector_dim=vector_dim))
 
     @torch.no_grad()

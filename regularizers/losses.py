@@ -69,24 +69,28 @@ def projected_silhouette_chamfer(uv: torch.Tensor, mask: torch.Tensor, distance:
       the nearest projected vertex.
 
     Shape: uv [B, V, 2] pixel coordinates (u = column, v = row, centres at +0.5), mask and distance
-    [B, H, W] -> scalar. Occlusion is ignored: the silhouette is the union of all projected geometry."""
+    [B, H, W] -> scalar. Occlusion is ignored: the silhouette is the union of all projected geometry.
+    Frames with an empty mask are left out (there is nothing to pull towards)."""
     b, h, w = mask.shape
     scale = float(max(h, w))
+    filled = (mask > 0.5).flatten(1).any(1)
+    if not bool(filled.any()):
+        return uv.sum() * 0  # no silhouette anywhere: nothing to pull towards
+    uv, mask, distance = uv[filled], mask[filled], distance[filled]  # an empty frame has no target
     grid = torch.stack([uv[..., 0] / w * 2 - 1, uv[..., 1] / h * 2 - 1], -1)[:, :, None]  # [B, V, 1, 2]
     d = torch.nn.functional.grid_sample(distance[:, None].to(uv), grid, mode="bilinear", padding_mode="border",
                                         align_corners=False)[:, 0, :, 0]  # [B, V]
     outside = (d / scale) ** 2
     inside = []
-    for i in range(b):
+    for i in range(len(uv)):
         pix = torch.nonzero(mask[i] > 0.5)
-        if len(pix) == 0:
-            continue
         if len(pix) > samples:
             pix = pix[torch.randperm(len(pix), generator=generator)[:samples]]
         centres = torch.stack([pix[:, 1], pix[:, 0]], -1).to(uv) + 0.5  # (u, v)
-        inside.append((torch.cdist(centres, uv[i]).min(1).values / scale).pow(2).mean())
-    towards = torch.stack(inside).mean() if inside else uv.new_zeros(())
-    return outside.mean() + towards
+        with torch.no_grad():  # the nearest vertex per sample, in chunks: memory O(samples), not O(samples x V)
+            nearest = torch.cat([torch.cdist(chunk, uv[i]).argmin(1) for chunk in centres.split(128)])
+        inside.append(((centres - uv[i, nearest]).pow(2).sum(-1) / scale ** 2).mean())
+    return outside.mean() + torch.stack(inside).mean()
 
 
 def pixel_loss(rgb: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> torch.Tensor:

@@ -131,6 +131,8 @@ def test_refine_recovers_translated_frames(options):
     assert after < 0.4 * before, (before, after)
     assert np.array_equal(result.vertices[0], v)  # frame 0 stays the reference
     assert len(result.history) == 40 and all(np.isfinite(h["total"]) for h in result.history)
+    terms = {"chamfer", "depth"} if "w_chamfer" in options else set()
+    assert terms <= result.history[0].keys()  # the optional terms are really evaluated
 
 
 def test_refine_retarget_mode_makes_raw_rigid_without_rendering():
@@ -151,7 +153,7 @@ def test_regularized_frames_reach_frames_outside_the_batch():
     raw = (v[None] * (1 + rng.normal(0, 0.08, (10, len(v), 1)))).astype(np.float32)
     raw[0] = v
     common = dict(iters=6, mode="retarget", nodes=16, w_arap=1.0, frames_per_iter=1, curriculum=0, lr=0.01)
-    plain = Refiner(v, f, c, RefineConfig(**common)).refine(raw, []).vertices
+    plain = Refiner(v, f, c, RefineConfig(regularized_frames=0, **common)).refine(raw, []).vertices
     wide = Refiner(v, f, c, RefineConfig(regularized_frames=9, **common)).refine(raw, []).vertices
     per_frame = lambda x: np.array([edge_length_distortion(v, x[t:t + 1], f) for t in range(1, 10)])
     assert per_frame(wide).max() < per_frame(plain).max()
@@ -160,6 +162,10 @@ def test_regularized_frames_reach_frames_outside_the_batch():
         RefineConfig(regularized_frames=-2)
     auto = RefineConfig()  # -1: 16 extra frames on long clips only
     assert auto.extra_frames(32) == 0 and auto.extra_frames(160) == 16 and RefineConfig(regularized_frames=3).extra_frames(160) == 3
+    assert RefineConfig(regularized_frames=1000).extra_frames(10) == 6  # at most the frames outside a batch of 4
+    for bad in ({"keyframe_every": 2.5}, {"regularized_frames": 1.5}, {"iters": True}):
+        with pytest.raises(InputError):
+            RefineConfig(**bad)
 
 
 def test_divergence_guard_restores_best(monkeypatch):

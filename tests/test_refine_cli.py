@@ -56,6 +56,7 @@ def test_refine_end_to_end_with_every_export(tiny, tmp_path):
     mesh = load_mesh(tiny / "ball.ply")
     report = json.loads((out / "report.json").read_text())
     assert report["frames"] == 4 and report["refine"]["iters"] == 2
+    assert report["refine"]["regularized_frames_used"] == 0  # auto: a short clip
     assert len(report["refinement"]["history"]) == 2
     assert set(report["metrics"]) == {"raw", "refined"}
     for name in ("raw", "refined"):

@@ -297,6 +297,12 @@ def test_projected_silhouette_chamfer_pulls_both_ways_and_gradchecks():
     inside = torch.tensor([[[6.5, 6.5], [6.5, 13.5], [15.0, 6.5]]], dtype=torch.float64)
     assert projected_silhouette_chamfer(inside, m, d, 10_000) < loss.detach()
     g = torch.Generator().manual_seed(0)
-    uv0 = (torch.rand(1, 6, 2, dtype=torch.float64) * 16 + 2).requires_grad_(True)
+    uv0 = (torch.rand(1, 6, 2, dtype=torch.float64, generator=g) * 16 + 2).requires_grad_(True)
     fn = lambda x: projected_silhouette_chamfer(x, m, d.double(), samples=10_000)
     assert torch.autograd.gradcheck(fn, (uv0,), atol=1e-5)
+    # an empty-mask frame adds nothing (no constant, no gradient)
+    empty = np.concatenate([mask, np.zeros_like(mask)])
+    both = projected_silhouette_chamfer(torch.cat([inside, inside]), torch.as_tensor(empty),
+                                        torch.as_tensor(mask_distance(empty)), 10_000)
+    assert both.item() == pytest.approx(projected_silhouette_chamfer(inside, m, d, 10_000).item())
+    assert projected_silhouette_chamfer(inside, torch.zeros(1, 20, 20), d, 10_000).item() == 0

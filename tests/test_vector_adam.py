@@ -57,6 +57,14 @@ def test_weak_component_takes_a_small_step():
     assert ours[0].item() == pytest.approx(-0.1 / np.sqrt(1 + 1e-4), rel=1e-3)
 
 
+def test_other_shapes_fall_back_to_adam():
+    """Parameters whose last dimension is not the vector size get per-coordinate Adam."""
+    torch.manual_seed(2)
+    x0, c = torch.randn(4, 5, dtype=torch.float64), torch.randn(4, 5, dtype=torch.float64)
+    loss = lambda x: ((x - c) ** 2 * torch.arange(1, 6)).sum()
+    assert torch.allclose(_run(VectorAdam, x0, loss, lr=0.05), _run(torch.optim.Adam, x0, loss, lr=0.05), atol=1e-12)
+
+
 def test_rejects_bad_settings():
     with pytest.raises(ValueError):
         VectorAdam([torch.nn.Parameter(torch.zeros(3))], lr=-1)
