@@ -143,6 +143,7 @@ METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "refined_lr_x2": refine_method({"lr": 0.005, "lr_rotation": 0.025}),
     "refined_lr_x4": refine_method({"lr": 0.01, "lr_rotation": 0.05}),
     "refined_key4": refine_method({"keyframe_every": 4}),
+    "refined_key4_depth1": refine_method({"keyframe_every": 4, "w_depth": 1.0}),
     "refined_key4_lr_x4": refine_method(_KEY4_X4),
     "refined_key4_lr_x4_depth1": refine_method({**_KEY4_X4, "w_depth": 1.0}),
     "refined_key4_lr_x4_depth10": refine_method({**_KEY4_X4, "w_depth": 10.0}),
