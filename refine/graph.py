@@ -141,12 +141,11 @@ def keyframe_basis(num_frames: int, every: int) -> np.ndarray:
     if every < 1:
         raise ValueError(f"keyframe spacing must be >= 1, got {every}")
     keys = np.unique(np.append(np.arange(0, num_frames, every), num_frames - 1))
+    if len(keys) == 1:
+        return np.ones((num_frames, 1), np.float32)
     t = np.arange(num_frames)
     basis = np.zeros((num_frames, len(keys)), np.float32)
-    right = np.clip(np.searchsorted(keys, t, side="right"), 1, max(1, len(keys) - 1))
-    if len(keys) == 1:
-        basis[:, 0] = 1
-        return basis
+    right = np.clip(np.searchsorted(keys, t, side="right"), 1, len(keys) - 1)
     left = right - 1
     frac = (t - keys[left]) / (keys[right] - keys[left])
     basis[t, left] = 1 - frac

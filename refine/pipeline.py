@@ -320,7 +320,8 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         mesh = inputs.mesh
         num_frames, num_vertices = len(inputs.views[0][1]), mesh.num_vertices
         side = max(inputs.views[0][1].shape[1:3])
-        need = estimate_memory_gb(num_frames, num_vertices, side, rcfg.size, rcfg.iters, rcfg.extra_frames(num_frames))
+        extra_frames = rcfg.extra_frames(num_frames)
+        need = estimate_memory_gb(num_frames, num_vertices, side, rcfg.size, rcfg.iters, extra_frames)
         if need > config.max_memory_gb:
             raise InputError(f"this job needs about {need:.1f} GB ({num_frames} frames x {num_vertices:,} vertices), "
                              f"more than --max-memory-gb {config.max_memory_gb:g}; use fewer frames (--fps, a "
@@ -399,7 +400,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         report = {
             "inputs": {"videos": [str(v) for v in videos], "mesh": str(mesh_path) if mesh_path else None,
                        "camera": config.camera, "mesh_source": inputs.mesh_source, "masks": inputs.masks},
-            "command": asdict(config), "refine": {**asdict(rcfg), "regularized_frames_used": rcfg.extra_frames(num_frames)},
+            "command": asdict(config), "refine": {**asdict(rcfg), "regularized_frames_used": extra_frames},
             "frames": num_frames, "vertices": num_vertices, "faces": int(len(mesh.faces)), "fps": inputs.fps,
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
