@@ -8,7 +8,9 @@ rendered by the project. Input = the front view; the reference mesh is the groun
 
 Metrics (feedforward.metrics) per asset and method, aggregated per subset: trajectory L2 and Rec MSE;
 CD and F-score (Motion 3-to-4 protocol); silhouette IoU, PSNR and perceptual distance on the three views
-the input never saw. Methods: ``static`` (frame 0 repeated); later stages register theirs in ``METHODS``.
+the input never saw; silhouette IoU on the input view against the input masks (what a refinement can
+see: a high input IoU with a low unseen IoU is view inconsistency). Methods: ``static`` (frame 0
+repeated); later stages register theirs in ``METHODS``.
 
     mesh4d-benchmark --out out/benchmark            # prints the markdown table, writes JSON and a plot
 """
@@ -173,12 +175,16 @@ def evaluate(case: BenchmarkCase, pred: np.ndarray, size: int, samples: int, see
         result.update({f"stuck_{k}": v for k, v in metrics.trajectory_errors(pred[:, case.stuck], gt[:, case.stuck]).items()})
     chamfer = metrics.sequence_chamfer(pred, case.gt.faces, gt, case.gt.faces, samples=samples, seed=seed)
     result["cd"], result["fscore"] = float(chamfer["cd"].mean()), float(chamfer["fscore"].mean())
-    unseen = orthogonal_views(default_camera(size, size))[1:]
+    front = default_camera(size, size)
+    unseen = orthogonal_views(front)[1:]
     renderer = Renderer(case.gt.faces, case.gt.colors, RenderConfig(spp=4, seed=seed))
     if (size, seed) not in case.unseen_renders:
         case.unseen_renders[(size, seed)] = [renderer.render_numpy(gt[t], unseen, seed=seed + t) for t in range(len(gt))]
-    ious, psnrs, percs = [], [], []
+    ious, psnrs, percs, input_ious = [], [], [], []
     for t in range(len(gt)):
+        if case.masks.shape[1:] == (size, size):
+            input_ious.append(metrics.silhouette_iou(renderer.render_numpy(pred[t], [front], seed=seed + t)[1][0, 0],
+                                                     case.masks[t]))
         p_rgb, p_a = renderer.render_numpy(pred[t], unseen, seed=seed + t)
         g_rgb, g_a = case.unseen_renders[(size, seed)][t]
         for c in range(len(unseen)):
@@ -187,11 +193,13 @@ def evaluate(case: BenchmarkCase, pred: np.ndarray, size: int, samples: int, see
         percs.append(metrics.perceptual(p_rgb[0], g_rgb[0]))
     result.update(iou_unseen=float(np.mean(ious)), psnr_unseen=float(np.mean(psnrs)),
                   perceptual_unseen=float(np.mean(percs)))
+    if input_ious:
+        result["iou_input"] = float(np.mean(input_ious))
     return result
 
 
 COLUMNS = (("edge_distortion", "edge distortion"), ("traj_l2", "traj L2"), ("rec_mse", "Rec MSE"), ("cd", "CD"), ("fscore", "F-score"),
-           ("stuck_traj_l2", "stuck traj L2"), ("iou_unseen", "IoU (unseen)"), ("psnr_unseen", "PSNR (unseen)"), ("perceptual_unseen", "perceptual (unseen)"))
+           ("stuck_traj_l2", "stuck traj L2"), ("iou_input", "IoU (input)"), ("iou_unseen", "IoU (unseen)"), ("psnr_unseen", "PSNR (unseen)"), ("perceptual_unseen", "perceptual (unseen)"))
 
 
 def markdown_table(rows: list[dict]) -> str:

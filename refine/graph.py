@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
 
 from regularizers.arap import mesh_edges, rotation_from_covariance
 
@@ -64,9 +65,8 @@ def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256,
     separate part) gets a node of its own, so every connected component is driven by its own nodes."""
     vertices = np.asarray(vertices, np.float64)
     nodes = list(farthest_points(vertices, num_nodes))
-    spacing = float(np.max(np.min(np.linalg.norm(vertices[:, None] - vertices[nodes][None], axis=-1), axis=1))
-                    if len(vertices) <= 20_000 else _spacing_kdtree(vertices, nodes))
-    spacing = max(spacing, 1e-6)
+    # node spacing: the largest distance from a vertex to its nearest node
+    spacing = max(float(cKDTree(vertices[nodes]).query(vertices)[0].max()), 1e-6)
     radius = 3.0 * spacing
     sigma = spacing
     n = len(vertices)
@@ -99,12 +99,6 @@ def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256,
     w = np.where(np.isfinite(best_d), np.exp(-best_d ** 2 / (2 * sigma ** 2)), 0.0)
     w = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
     return GraphWeights(np.asarray(nodes, np.int64), best_i, w.astype(np.float32), spacing)
-
-
-def _spacing_kdtree(vertices: np.ndarray, nodes) -> float:
-    from scipy.spatial import cKDTree
-
-    return float(cKDTree(vertices[nodes]).query(vertices)[0].max())
 
 
 def fit_node_transforms(rest: torch.Tensor, frames: torch.Tensor, weights: GraphWeights,

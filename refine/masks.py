@@ -18,6 +18,7 @@ composited onto black.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,13 +41,20 @@ def _border(image: np.ndarray, width: int) -> np.ndarray:
     return m
 
 
-def border_model(image: np.ndarray, width: int = 4) -> np.ndarray:
-    """A quadratic colour field a + b x + c y + d x^2 + e xy + f y^2 fitted (robustly, twice) to the
-    border pixels of ``image`` [H, W, 3] float. Returns the background image [H, W, 3]."""
-    h, w = image.shape[:2]
+@functools.lru_cache(maxsize=4)
+def _quadratic_basis(h: int, w: int) -> np.ndarray:
+    """[H, W, 6]: 1, x, y, x^2, xy, y^2 on the pixel grid (x, y in [-0.5, 0.5]); read-only, shared."""
     ys, xs = np.mgrid[0:h, 0:w]
     x, y = xs / max(1, w - 1) - 0.5, ys / max(1, h - 1) - 0.5
     basis = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+    basis.flags.writeable = False
+    return basis
+
+
+def border_model(image: np.ndarray, width: int = 4) -> np.ndarray:
+    """A quadratic colour field a + b x + c y + d x^2 + e xy + f y^2 fitted (robustly, twice) to the
+    border pixels of ``image`` [H, W, 3] float. Returns the background image [H, W, 3]."""
+    basis = _quadratic_basis(*image.shape[:2])
     mask = _border(image, width)
     a, b = basis[mask], image[mask]
     coef = np.linalg.lstsq(a, b, rcond=None)[0]
@@ -59,8 +67,6 @@ def border_model(image: np.ndarray, width: int = 4) -> np.ndarray:
 def estimate_masks(frames: np.ndarray, grabcut: bool = True, min_threshold: float = 0.08,
                    grabcut_iters: int = 3) -> MaskResult:
     """Masks for frames [T, H, W, 3] (uint8 or float in [0, 1]) on an unknown static background."""
-    import cv2
-
     f = np.asarray(frames)
     f = f.astype(np.float32) / 255.0 if f.dtype == np.uint8 else f.astype(np.float32)
     if f.ndim != 4 or f.shape[-1] != 3 or len(f) == 0:
@@ -86,9 +92,10 @@ def _estimate(f: np.ndarray, plate: np.ndarray | None, grabcut: bool, min_thresh
         if plate is not None:
             candidates["plate"] = plate
         # the model that explains the frame's border best (the object rarely covers the border)
-        errors = {k: float(np.median(np.linalg.norm(candidates[k] - image, axis=-1)[ring])) for k in candidates}
+        dists = {k: np.linalg.norm(candidates[k] - image, axis=-1) for k in candidates}
+        errors = {k: float(np.median(d[ring])) for k, d in dists.items()}
         name = min(errors, key=errors.get)
-        dist = np.linalg.norm(image - candidates[name], axis=-1)
+        dist = dists[name]
         # threshold: well above the model's error on the border (noise, compression), and Otsu's split
         # when the object is large enough for it to be meaningful
         noise = float(np.quantile(dist[ring], 0.95))

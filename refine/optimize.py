@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from regularizers.arap import ARAPLoss, arap_energy
+from regularizers.arap import ARAPLoss
 from regularizers.losses import (acceleration, laplacian_smoothness, mask_distance, multiscale_silhouette_loss, pixel_loss,
                                  prior_deviation, projected_silhouette_chamfer, ssim_loss, uniform_laplacian, velocity)
 from regularizers.perceptual import perceptual_from_spec
@@ -415,11 +415,11 @@ class Refiner:
                 if values:
                     terms[name] = torch.stack(values).mean()
         if w["arap"] > 0:
-            terms["arap"] = arap_energy(self.arap.rest, reg, self.arap.graph).mean()
+            terms["arap"] = self.arap(reg)
         consecutive = torch.as_tensor(np.flatnonzero(np.diff(ids) == 1))
         if w["arap_temporal"] > 0 and len(consecutive):
             # only pairs of frames t, t + 1 (the evaluated frames can have gaps)
-            terms["arap_temporal"] = arap_energy(frames[consecutive].detach(), frames[consecutive + 1], self.arap.graph).mean()
+            terms["arap_temporal"] = self.arap(frames, against="previous", pairs=consecutive)
         if w["velocity"] > 0:
             terms["velocity"] = _windowed(velocity, frames, ids, regularized, 1)
         if w["acceleration"] > 0:

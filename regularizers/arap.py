@@ -135,11 +135,15 @@ class ARAPLoss(torch.nn.Module):
                       else uniform_weights(faces, len(rest_vertices)))
         self.register_buffer("rest", torch.as_tensor(np.asarray(rest_vertices, np.float32)))
 
-    def forward(self, deformed: torch.Tensor, against: str = "rest") -> torch.Tensor:
+    def forward(self, deformed: torch.Tensor, against: str = "rest", pairs: torch.Tensor | None = None) -> torch.Tensor:
+        """``pairs`` (with ``against="previous"``): indices t of the frames whose frame t + 1 follows in
+        ``deformed`` (for batches with gaps); default: every consecutive pair."""
         if against == "rest":
             return arap_energy(self.rest, deformed, self.graph).mean()
         if against == "previous":
-            if deformed.shape[0] < 2:
+            if pairs is None:
+                pairs = torch.arange(deformed.shape[0] - 1)
+            if len(pairs) == 0:
                 return deformed.sum() * 0
-            return arap_energy(deformed[:-1].detach(), deformed[1:], self.graph).mean()
+            return arap_energy(deformed[pairs].detach(), deformed[pairs + 1], self.graph).mean()
         raise ValueError(f"against must be 'rest' or 'previous', got {against!r}")

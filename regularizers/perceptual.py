@@ -94,17 +94,6 @@ def _default_backbone(device) -> FeatureBackbone:
     return _BACKBONES[key]
 
 
-class PerceptualLoss(torch.nn.Module):
-    """Module form of :func:`perceptual_distance` (mean over the batch)."""
-
-    def __init__(self, backbone: FeatureBackbone | None = None):
-        super().__init__()
-        self.backbone = backbone or FilterBankBackbone()
-
-    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return perceptual_distance(x, y, self.backbone).mean()
-
-
 # --- real LPIPS / VGG-16 from local weights --------------------------------------------------------------
 VGG16_STAGES = ((64, 2), (128, 2), (256, 3), (512, 3), (512, 3))
 """(channels, convolutions) of VGG-16's five stages; each stage but the last ends in a 2x2 max-pool."""

@@ -32,7 +32,8 @@ def test_quick_benchmark_writes_table_json_and_plot(tmp_path, capsys):
     files = sorted(p.name for p in (out / "static").iterdir())
     assert len(files) == 2 and all(f.endswith(".json") for f in files)
     row = json.loads((out / "static" / files[0]).read_text())
-    assert {"traj_l2", "rec_mse", "cd", "fscore", "iou_unseen", "psnr_unseen", "perceptual_unseen"} <= set(row["metrics"])
+    assert {"traj_l2", "rec_mse", "cd", "fscore", "iou_input", "iou_unseen", "psnr_unseen",
+            "perceptual_unseen"} <= set(row["metrics"])
     assert (out / "plot.png").stat().st_size > 1000 and (out / "table.md").is_file()
     with pytest.raises(Exception, match="exists"):
         B.run(["static"], out, quick=True, assets_dir=None, quiet=True)
@@ -49,6 +50,9 @@ def test_static_baseline_metrics_are_the_motion_itself():
     perfect = B.evaluate(case, gt.copy(), size=32, samples=2000)
     assert perfect["traj_l2"] == 0 and perfect["iou_unseen"] == 1.0 and perfect["psnr_unseen"] == 100.0
     assert perfect["cd"] < result["cd"]
+    # the input view against the input masks (rendered with other samples: equal up to boundary pixels,
+    # which are many at 32 px)
+    assert perfect["iou_input"] > 0.75 and result["iou_input"] < perfect["iou_input"] - 0.05
 
 
 def test_unknown_method_is_refused(tmp_path):

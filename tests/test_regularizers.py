@@ -134,6 +134,13 @@ def test_arap_loss_against_rest_and_previous_frame():
     moving = stretched[:1] + torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.2, 0.1, 0.0]])[:, None]
     assert float(loss(moving, against="previous")) < 1e-10
     assert float(loss(moving)) > 1e-3
+    # only the given pairs (t, t + 1): frames 0 -> 1 are rigid, 1 -> 2 stretch
+    gapped = torch.stack([rest, rest + 0.1, rest * torch.tensor([1.3, 1.0, 1.0])])
+    assert float(loss(gapped, against="previous", pairs=torch.tensor([0]))) < 1e-10
+    assert float(loss(gapped, against="previous", pairs=torch.tensor([1]))) > 1e-3
+    expected = arap_energy(gapped[:2].detach(), gapped[1:], loss.graph).mean()
+    assert torch.allclose(loss(gapped, against="previous"), expected)
+    assert float(loss(gapped, against="previous", pairs=torch.tensor([], dtype=torch.long))) == 0.0
     with pytest.raises(ValueError):
         loss(frames, against="nothing")
 
