@@ -129,35 +129,45 @@ def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np
         gt = case.gt
         refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, RefineConfig(**(overrides or {})))
         size = case.video.shape[1]
-        return refiner.refine(raw, [View(default_camera(size, size), case.video, case.masks)]).vertices
+        result = refiner.refine(raw, [View(default_camera(size, size), case.video, case.masks)])
+        method.last_info = {"stages": result.stages} if result.stages else None
+        return result.vertices
 
     method.overrides = dict(overrides or {})
+    method.last_info = None
     return method
 
 
 _KEY4_X4 = {"keyframe_every": 4, "lr": 0.01, "lr_rotation": 0.05}
 """Keyframed corrections with the old learning rates (docs/refinement.md, "More optimisation power")."""
 
+def _variant(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
+    """A measured variant: the escalation off (the variants were measured before it became the default,
+    and escalating an already wider variant would widen it twice)."""
+    return refine_method({"escalate_iou": 0.0, **overrides})
+
+
 METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "static": static_method, "raw": raw_method, "refined": refine_method(),
-    "refined_euclidean": refine_method({"geodesic": False}),
-    "refined_raw_anchor": refine_method({"anchor": "raw"}),
-    "refined_lr_x2": refine_method({"lr": 0.005, "lr_rotation": 0.025}),
-    "refined_lr_x4": refine_method({"lr": 0.01, "lr_rotation": 0.05}),
-    "refined_key4": refine_method({"keyframe_every": 4}),
-    "refined_key4_depth1": refine_method({"keyframe_every": 4, "w_depth": 1.0}),
-    "refined_key4_lr_x4": refine_method(_KEY4_X4),
-    "refined_key4_lr_x4_depth1": refine_method({**_KEY4_X4, "w_depth": 1.0}),
-    "refined_key4_lr_x4_depth10": refine_method({**_KEY4_X4, "w_depth": 10.0}),
-    "refined_key4_lr_x4_blur16": refine_method({**_KEY4_X4, "silhouette_blur": "0,2,6,16"}),
-    "refined_key4_lr_x4_sil": refine_method({**_KEY4_X4, "w_perceptual": 0.0}),
-    "refined_chamfer1": refine_method({"w_chamfer": 1.0}),
-    "refined_chamfer5": refine_method({"w_chamfer": 5.0}),
-    "refined_chamfer50": refine_method({"w_chamfer": 50.0}),
-    "refined_wide_reg": refine_method({"regularized_frames": 16}),
-    "refined_silhouette_only": refine_method({"w_perceptual": 0.0}),
-    "refined_ssim": refine_method({"w_perceptual": 0.0, "w_ssim": 0.05}),
-    "refined_pixel": refine_method({"w_perceptual": 0.0, "w_pixel": 0.05}),
+    "refined_no_escalation": _variant({}),
+    "refined_euclidean": _variant({"geodesic": False}),
+    "refined_raw_anchor": _variant({"anchor": "raw"}),
+    "refined_lr_x2": _variant({"lr": 0.005, "lr_rotation": 0.025}),
+    "refined_lr_x4": _variant({"lr": 0.01, "lr_rotation": 0.05}),
+    "refined_key4": _variant({"keyframe_every": 4}),
+    "refined_key4_depth1": _variant({"keyframe_every": 4, "w_depth": 1.0}),
+    "refined_key4_lr_x4": _variant(_KEY4_X4),
+    "refined_key4_lr_x4_depth1": _variant({**_KEY4_X4, "w_depth": 1.0}),
+    "refined_key4_lr_x4_depth10": _variant({**_KEY4_X4, "w_depth": 10.0}),
+    "refined_key4_lr_x4_blur16": _variant({**_KEY4_X4, "silhouette_blur": "0,2,6,16"}),
+    "refined_key4_lr_x4_sil": _variant({**_KEY4_X4, "w_perceptual": 0.0}),
+    "refined_chamfer1": _variant({"w_chamfer": 1.0}),
+    "refined_chamfer5": _variant({"w_chamfer": 5.0}),
+    "refined_chamfer50": _variant({"w_chamfer": 50.0}),
+    "refined_wide_reg": _variant({"regularized_frames": 16}),
+    "refined_silhouette_only": _variant({"w_perceptual": 0.0}),
+    "refined_ssim": _variant({"w_perceptual": 0.0, "w_ssim": 0.05}),
+    "refined_pixel": _variant({"w_perceptual": 0.0, "w_pixel": 0.05}),
 }
 """Method name -> function from a case to predicted vertices [T, V, 3] in the case's normalised space."""
 
@@ -305,6 +315,8 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
                            "frames": case.gt.num_frames, "vertices": int(case.gt.vertices.shape[1]),
                            "method": method, "method_seconds": seconds, "config": case.config,
                            "metrics": evaluate(case, pred, size, samples)}
+                    if getattr(METHODS[method], "last_info", None):
+                        row["refine"] = METHODS[method].last_info  # e.g. escalation stages
                     rows.append(row)
                     (tmp / method).mkdir(exist_ok=True)
                     (tmp / method / f"{case.name.replace(':', '_')}.json").write_text(json.dumps(row, indent=1))

@@ -22,7 +22,7 @@ import copy
 import math
 import time
 from pathlib import Path
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -42,6 +42,8 @@ from .vector_adam import VectorAdam
 LONG_CLIP_FRAMES = 64
 """Clips longer than this get ``AUTO_REGULARIZED_FRAMES`` regularised-only frames per step by default."""
 AUTO_REGULARIZED_FRAMES = 16
+METRIC_SIZE = 256
+"""Longer side, in pixels, at which the input-view fit is judged (escalation; the benchmark's size)."""
 
 
 @dataclass
@@ -115,6 +117,19 @@ class RefineConfig:
     """Extra frames per step that get only the regularisers (ARAP, smoothness, prior), no rendering: cheap
     coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch; -1, auto:
     16 on clips longer than 64 frames, else 0; measured in docs/refinement.md)."""
+    escalate_iou: float = 0.85
+    """Escalation: when the refined frames' input-view silhouette IoU (at 256 px, mean over the refined
+    frames and views) stays below this, refine again from the raw frames with more reach (node
+    corrections on keyframes ``escalate_keyframe_every`` apart, learning rates times ``escalate_lr_scale``)
+    and keep that result only if its IoU is higher by at least ``escalate_margin``. More reach fixes a
+    visible part that the default cannot reach (a large gain in fit) and overfits an ambiguous one (little
+    or no gain); chosen and validated on the benchmark, docs/refinement.md. 0: never."""
+    escalate_margin: float = 0.02
+    """Input-view IoU gain the escalated result needs to be kept."""
+    escalate_keyframe_every: int = 4
+    """Keyframe spacing of the escalated refinement."""
+    escalate_lr_scale: float = 4.0
+    """Learning-rate factor of the escalated refinement (translations and rotations)."""
     curriculum: float = 0.3
     """Fraction of the iterations over which frames are unlocked in order (0: all from the start)."""
     check_every: int = 10
@@ -132,7 +147,8 @@ class RefineConfig:
     """Mitsuba variant override."""
 
     def __post_init__(self):
-        for name in ("iters", "frames_per_iter", "spp", "nodes", "node_neighbors", "keyframe_every", "regularized_frames"):
+        for name in ("iters", "frames_per_iter", "spp", "nodes", "node_neighbors", "keyframe_every", "regularized_frames",
+                     "escalate_keyframe_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise InputError(f"{name} must be an integer, got {value!r}")
@@ -142,8 +158,14 @@ class RefineConfig:
             raise InputError(f"refinement size must lie in [16, 1024], got {self.size}")
         if self.frames_per_iter < 1 or self.spp < 1 or self.nodes < 1 or self.node_neighbors < 1:
             raise InputError("frames_per_iter, spp, nodes and node_neighbors must be >= 1")
-        if not 0 <= self.keyframe_every <= 100_000:
-            raise InputError(f"keyframe_every must be in [0, 100000], got {self.keyframe_every}")
+        if not 0 <= self.keyframe_every <= 100_000 or not 0 <= self.escalate_keyframe_every <= 100_000:
+            raise InputError(f"keyframe_every and escalate_keyframe_every must be in [0, 100000], got "
+                             f"{self.keyframe_every} and {self.escalate_keyframe_every}")
+        if not 0 <= self.escalate_iou <= 1 or not 0 <= self.escalate_margin <= 1:
+            raise InputError(f"escalate_iou and escalate_margin must lie in [0, 1], got {self.escalate_iou} "
+                             f"and {self.escalate_margin}")
+        if not (math.isfinite(self.escalate_lr_scale) and 0 < self.escalate_lr_scale <= 100):
+            raise InputError(f"escalate_lr_scale must lie in (0, 100], got {self.escalate_lr_scale}")
         if not -1 <= self.regularized_frames <= 100_000:
             raise InputError(f"regularized_frames must be -1 (auto) or in [0, 100000], got {self.regularized_frames}")
         if self.mode not in ("reconstruct", "retarget"):
@@ -206,6 +228,8 @@ class RefineResult:
     restores: int = 0
     stopped: str = "iterations"
     seconds: float = 0.0
+    stages: list[dict] = field(default_factory=list)
+    """With escalation: per refinement run, its settings, input-view IoU and whether it was kept."""
 
 
 def _resize(images: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -280,7 +304,58 @@ class Refiner:
                 self._perceptual = perceptual_from_spec(cfg.perceptual).eval()
             except (OSError, ValueError, RuntimeError) as exc:
                 raise InputError(f"cannot load the perceptual backbone {cfg.perceptual!r}: {exc}") from None
+        result = self._optimize(raw, targets, trainable, callback)
+        if not (targets and cfg.escalate_iou > 0):
+            return result
+        iou = self.input_iou(result.vertices, views, trainable)
+        stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "input_iou": iou, "kept": True}]
+        if iou < cfg.escalate_iou:
+            wider = replace(cfg, keyframe_every=cfg.escalate_keyframe_every, lr=cfg.lr * cfg.escalate_lr_scale,
+                            lr_rotation=cfg.lr_rotation * cfg.escalate_lr_scale, escalate_iou=0.0)
+            def tagged(it: int, record: dict) -> None:
+                record["stage"] = 1  # the history shows which run a step belongs to
+                if callback is not None:
+                    callback(it, record)
 
+            self.config = wider
+            try:
+                second = self._optimize(raw, targets, trainable, tagged)
+            finally:
+                self.config = cfg
+            iou2 = self.input_iou(second.vertices, views, trainable)
+            keep = iou2 >= iou + cfg.escalate_margin
+            stages.append({"keyframe_every": wider.keyframe_every, "lr_scale": cfg.escalate_lr_scale,
+                           "input_iou": iou2, "kept": keep})
+            if keep:
+                stages[0]["kept"] = False
+                second.history = result.history + second.history
+                second.restores += result.restores
+                result = second
+        result.stages = stages
+        result.seconds = time.perf_counter() - start
+        return result
+
+    def input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray) -> float:
+        """Mean silhouette IoU (thresholds 0.5) of ``vertices`` [T, V, 3] against the views' masks over
+        ``frames`` and every view, at ``METRIC_SIZE`` px on the longer side whatever the input or refinement
+        size: what the refinement can judge without ground truth."""
+        from feedforward.metrics import silhouette_iou
+
+        ious = []
+        for view in views:
+            camera = scaled_camera(view.camera, METRIC_SIZE)
+            for chunk in np.array_split(frames, max(1, len(frames) // 16)):
+                _, alpha = self.renderer.render_numpy(vertices[chunk], camera, spp=4, seed=self.config.seed)
+                masks = _resize(view.masks[chunk], camera.width, camera.height)
+                ious += [silhouette_iou(alpha[i, 0], masks[i]) for i in range(len(chunk))]
+        return float(np.mean(ious))
+
+    def _optimize(self, raw: np.ndarray, targets, trainable: np.ndarray,
+                  callback: Callable[[int, dict], None] | None) -> RefineResult:
+        """One refinement run of ``self.config`` from the raw frames."""
+        cfg = self.config
+        start = time.perf_counter()
+        num_frames = len(raw)
         torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)
         model = DeformationGraph(self.weights, num_frames, len(self.rest), cfg.residuals, cfg.anchor, self.rest, raw,

@@ -202,6 +202,15 @@ def _report_md(report: dict) -> str:
     if report.get("alignment", {}).get("applied"):
         a = report["alignment"]
         lines += ["", f"The mesh was aligned to frame 0 (IoU {a['iou_before']:.3f} -> {a['iou_after']:.3f})."]
+    stages = report["refinement"].get("stages") or []
+    if len(stages) > 1:
+        first, second = stages
+        lines += ["", f"Escalation: the input-view IoU after refinement was {first['input_iou']:.3f}, below "
+                  f"--escalate-iou; a second run with keyframes every {second['keyframe_every']} frames and "
+                  f"learning rates x{second['lr_scale']:g} reached {second['input_iou']:.3f}, "
+                  + ("kept." if second["kept"] else "not enough of a gain: the first run was kept.")]
+    elif stages:
+        lines += ["", f"No escalation: the input-view IoU after refinement was {stages[0]['input_iou']:.3f}."]
     if report["refinement"].get("history_len"):
         lines += ["", "![loss curve](loss.png)"]
     lines += ["", "These metrics compare renders with the input video only; they say nothing about the views the "
@@ -373,14 +382,23 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         refinement: dict = {"stopped": "skipped (--iters 0)"}
         refined = None
         if rcfg.iters > 0:
-            bar = track(range(rcfg.iters), rcfg.iters, "refining")
-            steps = iter(bar)
-            result = refiner.refine(raw, views, callback=lambda it, rec: next(steps, None))
-            for _ in steps:  # finish the bar when refinement stopped early
-                pass
+            bars: dict = {}
+
+            def step(it: int, record: dict) -> None:
+                stage = record.get("stage", 0)  # 1: the escalated run (RefineConfig.escalate_iou)
+                if stage not in bars:
+                    bars[stage] = iter(track(range(rcfg.iters), rcfg.iters,
+                                             "refining" if stage == 0 else "refining again, more reach"))
+                next(bars[stage], None)
+
+            result = refiner.refine(raw, views, callback=step)
+            for steps in bars.values():  # finish the bars when refinement stopped early
+                for _ in steps:
+                    pass
             refined = result.vertices
             refinement = {"stopped": result.stopped, "best_iter": result.best_iter, "restores": result.restores,
-                          "seconds": result.seconds, "history_len": len(result.history), "history": result.history}
+                          "seconds": result.seconds, "history_len": len(result.history), "stages": result.stages,
+                          "history": result.history}
         lap("refine")
 
         metrics = {"raw": image_metrics(renderer, raw, views, rcfg.seed)}

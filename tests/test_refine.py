@@ -135,6 +135,36 @@ def test_refine_recovers_translated_frames(options):
     assert terms <= result.history[0].keys()  # the optional terms are really evaluated
 
 
+def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor():
+    """A far move that the small default rates cannot reach in a few steps: the input-view IoU stays below
+    the threshold, the escalated run (keyframes, rates x 8) fits better and is kept; above the threshold,
+    or with escalation off, one run."""
+    v, f, c = _sphere(2)
+    gt = np.stack([v, v + [0.12, 0.0, 0.0], v + [0.12, 0.0, 0.0], v + [0.12, 0.0, 0.0]]).astype(np.float32)
+    cam = default_camera(48, 48)
+    from render.renderer import RenderConfig, Renderer
+
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
+    view = View(cam, rgb[:, 0], alpha[:, 0])
+    raw = np.repeat(v[None], 4, axis=0)
+    base = dict(iters=30, size=48, frames_per_iter=1, nodes=16, curriculum=0, lr=0.001, lr_rotation=0.001,
+                w_perceptual=0.0, w_acceleration=0.0, escalate_keyframe_every=2, escalate_lr_scale=8.0)
+    calls = []
+    refiner = Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.97))
+    result = refiner.refine(raw, [view], callback=lambda it, rec: calls.append(it))
+    assert [s["kept"] for s in result.stages] == [False, True], result.stages
+    assert result.stages[1]["input_iou"] > result.stages[0]["input_iou"]
+    assert result.stages[1]["keyframe_every"] == 2 and len(result.history) == len(calls) == 60
+    assert refiner.config.escalate_iou == 0.97 and refiner.config.keyframe_every == 0  # config restored
+    assert refiner.input_iou(result.vertices, [view], np.arange(1, 4)) == pytest.approx(result.stages[1]["input_iou"])
+    assert refiner.input_iou(gt, [view], np.arange(1, 4)) > 0.9  # 48 px masks judged at 256 px
+    once = Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.01)).refine(raw, [view])
+    assert len(once.stages) == 1 and once.stages[0]["kept"] and len(once.history) == 30
+    assert Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.0)).refine(raw, [view]).stages == []
+    with pytest.raises(InputError, match="escalate_iou"):
+        RefineConfig(escalate_iou=1.5)
+
+
 def test_refine_retarget_mode_makes_raw_rigid_without_rendering():
     v, f, c = _sphere(2)
     rng = np.random.default_rng(0)

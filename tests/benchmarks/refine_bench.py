@@ -47,7 +47,8 @@ def main() -> None:
     row = {"vertices": int(seq.vertices.shape[1]), "frames": args.frames, "size": args.size, "iters": args.iters,
            "setup_s": round(setup, 2), "refine_s": round(result.seconds, 1), "total_s": round(total, 1),
            "s_per_iter": round(result.seconds / max(1, len(result.history)), 3), "peak_rss_gb": round(peak, 2),
-           "stopped": result.stopped}
+           "stopped": result.stopped,
+           "escalation": [{"input_iou": round(st["input_iou"], 3), "kept": st["kept"]} for st in result.stages]}
     print(json.dumps(row))
 
 

@@ -26,11 +26,22 @@ def _pct(new: float, old: float) -> str:
     return f"{100 * (new - old) / old:+.0f}%"
 
 
+def _stages(info: dict | None) -> str:
+    stages = (info or {}).get("stages") or []
+    if len(stages) < 2:
+        return f"{stages[0]['input_iou']:.3f}, none" if stages else "-"
+    kept = "kept" if stages[1]["kept"] else "not kept"
+    return f"{stages[0]['input_iou']:.3f} -> {stages[1]['input_iou']:.3f}, {kept}"
+
+
 def table(rows: dict, base: str, method: str, static: dict | None) -> str:
     assets = [a for a, m in rows if m == method and (a, base) in rows]
     head = ["asset", "subsets", "frames", "static CD", f"{base} CD", f"{method} CD", "CD change",
             f"{base} IoU (unseen)", f"{method} IoU (unseen)", f"{base} edge", f"{method} edge",
             f"{base} Rec MSE", f"{method} Rec MSE", f"{base} stuck L2", f"{method} stuck L2", "refine s"]
+    escalated = any(rows[(a, method)].get("refine") for a in assets)
+    if escalated:
+        head.append("escalation: input IoU first -> second run")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     worse, cd_b, cd_m, iou_b, iou_m, edge_m, stuck = [], [], [], [], [], [], []
     for asset in assets:
@@ -50,6 +61,8 @@ def table(rows: dict, base: str, method: str, static: dict | None) -> str:
                  f"{mm['edge_distortion']:.3f}", f"{mb['rec_mse']:.4f}", f"{mm['rec_mse']:.4f}",
                  f"{stuck_b:.4f}" if stuck_b is not None else "-", f"{stuck_m:.4f}" if stuck_m is not None else "-",
                  f"{m['method_seconds']:.0f}"]
+        if escalated:
+            cells.append(_stages(m.get("refine")))
         lines.append("| " + " | ".join(cells) + " |")
     n = len(assets)
     agg = ["", f"| aggregate ({n} cases) | {base} | {method} |", "|---|---|---|",
