@@ -312,6 +312,7 @@ class Refiner:
         if iou < cfg.escalate_iou:
             wider = replace(cfg, keyframe_every=cfg.escalate_keyframe_every, lr=cfg.lr * cfg.escalate_lr_scale,
                             lr_rotation=cfg.lr_rotation * cfg.escalate_lr_scale, escalate_iou=0.0)
+
             def tagged(it: int, record: dict) -> None:
                 record["stage"] = 1  # the history shows which run a step belongs to
                 if callback is not None:
