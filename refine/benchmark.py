@@ -150,6 +150,9 @@ def _variant(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
 METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "static": static_method, "raw": raw_method, "refined": refine_method(),
     "refined_no_escalation": _variant({}),
+    "refined_depth10": refine_method({"w_depth": 10.0}),
+    "refined_depth1": refine_method({"w_depth": 1.0}),
+    "refined_depth10_start": refine_method({"w_depth": 10.0, "depth_reference": "start"}),
     "refined_euclidean": _variant({"geodesic": False}),
     "refined_raw_anchor": _variant({"anchor": "raw"}),
     "refined_lr_x2": _variant({"lr": 0.005, "lr_rotation": 0.025}),

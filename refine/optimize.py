@@ -110,9 +110,13 @@ class RefineConfig:
     """Weight of the two-sided 2D chamfer between the projected vertices and the input silhouette (a
     long-range silhouette term: a target region far from every part still pulls the nearest vertices)."""
     w_depth: float = 0.0
-    """Weight of the squared correction (refined - raw) along each vertex's view ray, the direction one
-    camera cannot see (with several views, the smallest over the views: a heuristic). Applies to the
-    rendered frames."""
+    """Weight of the squared correction along each vertex's view ray, the direction one camera cannot see
+    (with several views, the smallest over the views: a heuristic), measured from ``depth_reference``.
+    Applies to the rendered frames."""
+    depth_reference: str = "raw"
+    """What the depth term measures the correction from: ``raw`` (the network's frames) or ``start`` (the
+    optimisation's starting point, with ``anchor=rest`` the node-wise rigid fits: only the optimiser's own
+    movement along the rays is penalised, not the rigid fit's)."""
     regularized_frames: int = -1
     """Extra frames per step that get only the regularisers (ARAP, smoothness, prior), no rendering: cheap
     coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch; -1, auto:
@@ -130,6 +134,9 @@ class RefineConfig:
     """Keyframe spacing of the escalated refinement."""
     escalate_lr_scale: float = 4.0
     """Learning-rate factor of the escalated refinement (translations and rotations)."""
+    escalate_w_depth: float = 0.0
+    """Depth-term weight of the escalated refinement (-1: the same as ``w_depth``; default 0: the wider run
+    may move in depth, which a wing flap seen from the front needs; docs/refinement.md)."""
     curriculum: float = 0.3
     """Fraction of the iterations over which frames are unlocked in order (0: all from the start)."""
     check_every: int = 10
@@ -166,6 +173,8 @@ class RefineConfig:
                              f"and {self.escalate_margin}")
         if not (math.isfinite(self.escalate_lr_scale) and 0 < self.escalate_lr_scale <= 100):
             raise InputError(f"escalate_lr_scale must lie in (0, 100], got {self.escalate_lr_scale}")
+        if not (self.escalate_w_depth == -1 or (math.isfinite(self.escalate_w_depth) and self.escalate_w_depth >= 0)):
+            raise InputError(f"escalate_w_depth must be -1 (as w_depth) or finite and >= 0, got {self.escalate_w_depth}")
         if not -1 <= self.regularized_frames <= 100_000:
             raise InputError(f"regularized_frames must be -1 (auto) or in [0, 100000], got {self.regularized_frames}")
         if self.mode not in ("reconstruct", "retarget"):
@@ -183,6 +192,8 @@ class RefineConfig:
             for path in filter(None, spec[len("lpips:"):].split(",")):
                 if not Path(path).is_file():
                     raise InputError(f"perceptual weights not found: {path}")
+        if self.depth_reference not in ("raw", "start"):
+            raise InputError(f"depth_reference must be 'raw' or 'start', got {self.depth_reference!r}")
         if self.optimizer not in ("adam", "vector_adam"):
             raise InputError(f"optimizer must be 'adam' or 'vector_adam', got {self.optimizer!r}")
         if self.silhouette_kind not in ("mse", "iou"):
@@ -308,10 +319,12 @@ class Refiner:
         if not (targets and cfg.escalate_iou > 0):
             return result
         iou = self.input_iou(result.vertices, views, trainable)
-        stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "input_iou": iou, "kept": True}]
+        stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
+                   "kept": True}]
         if iou < cfg.escalate_iou:
             wider = replace(cfg, keyframe_every=cfg.escalate_keyframe_every, lr=cfg.lr * cfg.escalate_lr_scale,
-                            lr_rotation=cfg.lr_rotation * cfg.escalate_lr_scale, escalate_iou=0.0)
+                            lr_rotation=cfg.lr_rotation * cfg.escalate_lr_scale, escalate_iou=0.0,
+                            w_depth=cfg.w_depth if cfg.escalate_w_depth < 0 else cfg.escalate_w_depth)
 
             def tagged(it: int, record: dict) -> None:
                 record["stage"] = 1  # the history shows which run a step belongs to
@@ -326,7 +339,7 @@ class Refiner:
             iou2 = self.input_iou(second.vertices, views, trainable)
             keep = iou2 >= iou + cfg.escalate_margin
             stages.append({"keyframe_every": wider.keyframe_every, "lr_scale": cfg.escalate_lr_scale,
-                           "input_iou": iou2, "kept": keep})
+                           "w_depth": wider.w_depth, "input_iou": iou2, "kept": keep})
             if keep:
                 stages[0]["kept"] = False
                 second.history = result.history + second.history
@@ -362,6 +375,9 @@ class Refiner:
         model = DeformationGraph(self.weights, num_frames, len(self.rest), cfg.residuals, cfg.anchor, self.rest, raw,
                                  cfg.keyframe_every)
         raw_t = torch.as_tensor(raw)
+        depth_ref = raw_t
+        if cfg.w_depth > 0 and cfg.depth_reference == "start":
+            depth_ref = self._evaluate(model, raw_t, np.arange(num_frames))
         groups = [{"params": [model.translation], "lr": cfg.lr}, {"params": [model.rotation], "lr": cfg.lr_rotation}]
         if model.residual is not None:
             groups.append({"params": [model.residual], "lr": cfg.lr_residual})
@@ -389,7 +405,7 @@ class Refiner:
                 rest_frames = np.setdiff1d(unlocked, batch)
                 extra = rng.choice(rest_frames, size=min(extra_frames, len(rest_frames)), replace=False)
                 regularized = np.union1d(batch, extra)
-            terms = self._loss_terms(model, raw_t, batch, targets, num_frames, regularized)
+            terms = self._loss_terms(model, raw_t, batch, targets, num_frames, regularized, depth_ref)
             total = sum(terms[k] * w for k, w in self._weights().items() if k in terms)
             record = {k: float(v.detach()) for k, v in terms.items()}
             record["total"] = float(total.detach()) if torch.is_tensor(total) else float(total)
@@ -436,12 +452,16 @@ class Refiner:
         if stopped == "diverged" and not math.isfinite(best[0]):
             # no finite iterate was ever checked: give the raw frames back untouched
             return RefineResult(raw.copy(), history, 0, restores, stopped, time.perf_counter() - start)
-        with torch.no_grad():
-            out = raw.copy()
-            for chunk in np.array_split(trainable, max(1, len(trainable) // 16)):
-                ids = torch.as_tensor(chunk)
-                out[chunk] = model(raw_t[ids], ids).numpy()
+        out = raw.copy()
+        out[trainable] = self._evaluate(model, raw_t, trainable).numpy()
         return RefineResult(out, history, best[1], restores, stopped, time.perf_counter() - start)
+
+    @staticmethod
+    def _evaluate(model: DeformationGraph, raw: torch.Tensor, frames: np.ndarray) -> torch.Tensor:
+        """The model's ``frames`` [N, V, 3], without gradients, 16 frames at a time."""
+        with torch.no_grad():
+            return torch.cat([model(raw[torch.as_tensor(chunk)], torch.as_tensor(chunk))
+                              for chunk in np.array_split(frames, max(1, len(frames) // 16))])
 
     def _weights(self) -> dict[str, float]:
         c = self.config
@@ -451,7 +471,7 @@ class Refiner:
                 "depth": c.w_depth, "chamfer": c.w_chamfer}
 
     def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int,
-                    regularized: np.ndarray | None = None):
+                    regularized: np.ndarray | None = None, depth_ref: torch.Tensor | None = None):
         """Image terms on the rendered ``batch``; regularisers on ``regularized`` (a superset; default the batch)."""
         cfg = self.config
         regularized = batch if regularized is None else regularized
@@ -486,7 +506,8 @@ class Refiner:
                     chamfer.append(projected_silhouette_chamfer(uv, mask_target[bt], distance[bt]))
             terms["silhouette"] = torch.stack(sil).mean()
             if w["depth"] > 0:
-                terms["depth"] = _along_rays(current - raw[bt], raw[bt], [camera for camera, *_ in targets])
+                ref = (raw if depth_ref is None else depth_ref)[bt]
+                terms["depth"] = _along_rays(current - ref, ref, [camera for camera, *_ in targets])
             for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim), ("chamfer", chamfer)):
                 if values:
                     terms[name] = torch.stack(values).mean()

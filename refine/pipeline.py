@@ -207,7 +207,8 @@ def _report_md(report: dict) -> str:
         first, second = stages
         lines += ["", f"Escalation: the input-view IoU after refinement was {first['input_iou']:.3f}, below "
                   f"--escalate-iou; a second run with keyframes every {second['keyframe_every']} frames and "
-                  f"learning rates x{second['lr_scale']:g} reached {second['input_iou']:.3f}, "
+                  f"learning rates x{second['lr_scale']:g}, depth-term weight {second.get('w_depth', 0):g} "
+                  f"(first run {first.get('w_depth', 0):g}), reached {second['input_iou']:.3f}, "
                   + ("kept." if second["kept"] else "not enough of a gain: the first run was kept.")]
     elif stages:
         lines += ["", f"No escalation: the input-view IoU after refinement was {stages[0]['input_iou']:.3f}."]

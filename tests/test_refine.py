@@ -150,9 +150,12 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
     base = dict(iters=30, size=48, frames_per_iter=1, nodes=16, curriculum=0, lr=0.001, lr_rotation=0.001,
                 w_perceptual=0.0, w_acceleration=0.0, escalate_keyframe_every=2, escalate_lr_scale=8.0)
     calls = []
-    refiner = Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.97))
+    # a depth term in the first run only (escalate_w_depth 0): the wider run is free to move in depth
+    refiner = Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.97, w_depth=0.01, escalate_w_depth=0.0))
     result = refiner.refine(raw, [view], callback=lambda it, rec: calls.append(it))
     assert [s["kept"] for s in result.stages] == [False, True], result.stages
+    assert [s["w_depth"] for s in result.stages] == [0.01, 0.0]
+    assert ["depth" in r for r in result.history] == [True] * 30 + [False] * 30
     assert result.stages[1]["input_iou"] > result.stages[0]["input_iou"]
     assert result.stages[1]["keyframe_every"] == 2 and len(result.history) == len(calls) == 60
     assert refiner.config.escalate_iou == 0.97 and refiner.config.keyframe_every == 0  # config restored
@@ -163,6 +166,8 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
     assert Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.0)).refine(raw, [view]).stages == []
     with pytest.raises(InputError, match="escalate_iou"):
         RefineConfig(escalate_iou=1.5)
+    with pytest.raises(InputError, match="escalate_w_depth"):
+        RefineConfig(escalate_w_depth=-0.5)
 
 
 def test_refine_retarget_mode_makes_raw_rigid_without_rendering():
@@ -287,3 +292,23 @@ def test_depth_term_penalises_only_what_no_view_sees():
     assert _along_rays(along_z, points, [front, side]).item() == pytest.approx(0.0, abs=1e-10)  # the side view sees z
     corr = (torch.randn(1, 2, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda c: _along_rays(c, points.double(), [front]), (corr,))
+
+
+def test_depth_reference_start_measures_from_the_rigid_fit_not_the_raw_frames():
+    """With ``anchor=rest`` the start is the node-wise rigid fit of the raw frames: a raw frame stretched
+    along the view ray differs from its fit in depth, so the depth term from ``raw`` is non-zero at the first
+    step, while from ``start`` it is zero there (only the optimiser's own movement counts)."""
+    v, f, c = _sphere(2)
+    cam = default_camera(32, 32)  # at +Z: depth is z
+    from render.renderer import RenderConfig, Renderer
+
+    raw = np.stack([v, v * [1.0, 1.0, 1.6]]).astype(np.float32)
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=2)).render_numpy(raw, cam, seed=1)
+    view = View(cam, rgb[:, 0], alpha[:, 0])
+    base = dict(iters=1, size=32, frames_per_iter=1, nodes=4, curriculum=0, w_perceptual=0.0, w_depth=1.0,
+                escalate_iou=0.0)
+    first = {ref: Refiner(v, f, c, RefineConfig(**base, depth_reference=ref)).refine(raw, [view]).history[0]["depth"]
+             for ref in ("raw", "start")}
+    assert first["raw"] > 1e-4 and first["start"] == pytest.approx(0.0, abs=1e-10), first
+    with pytest.raises(InputError, match="depth_reference"):
+        RefineConfig(depth_reference="rest")
