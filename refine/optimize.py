@@ -134,6 +134,13 @@ class RefineConfig:
     """Keyframe spacing of the escalated refinement."""
     escalate_lr_scale: float = 4.0
     """Learning-rate factor of the escalated refinement (translations and rotations)."""
+    escalate_trial: float = 0.4
+    """Fraction of the escalated run's steps after which its input-view IoU must be within
+    ``escalate_trial_slack`` of the first run's, or the escalated run stops there and is not kept (on the
+    benchmark, one that ends up rejected is far below by then, one that ends up kept close or above:
+    docs/refinement.md); 0: always run it to the end."""
+    escalate_trial_slack: float = 0.1
+    """How far below the first run's input IoU the escalated run may be at the trial check."""
     escalate_w_depth: float = 0.0
     """Depth-term weight of the escalated refinement (-1: the same as ``w_depth``; default 0: the wider run
     may move in depth, which a wing flap seen from the front needs; docs/refinement.md)."""
@@ -173,6 +180,9 @@ class RefineConfig:
                              f"and {self.escalate_margin}")
         if not (math.isfinite(self.escalate_lr_scale) and 0 < self.escalate_lr_scale <= 100):
             raise InputError(f"escalate_lr_scale must lie in (0, 100], got {self.escalate_lr_scale}")
+        if not 0 <= self.escalate_trial <= 1 or not 0 <= self.escalate_trial_slack <= 1:
+            raise InputError(f"escalate_trial and escalate_trial_slack must lie in [0, 1], got {self.escalate_trial} "
+                             f"and {self.escalate_trial_slack}")
         if not (self.escalate_w_depth == -1 or (math.isfinite(self.escalate_w_depth) and self.escalate_w_depth >= 0)):
             raise InputError(f"escalate_w_depth must be -1 (as w_depth) or finite and >= 0, got {self.escalate_w_depth}")
         if not -1 <= self.regularized_frames <= 100_000:
@@ -331,15 +341,24 @@ class Refiner:
                 if callback is not None:
                     callback(it, record)
 
+            trial = {}
+
+            def check(steps: int, frames: np.ndarray) -> bool:
+                trial.update(steps=steps, input_iou=self.input_iou(frames, views, trainable))
+                return trial["input_iou"] < iou - cfg.escalate_trial_slack  # far below the first run: stop
+
+            probe = ({max(1, round(cfg.escalate_trial * wider.iters))}, check) if cfg.escalate_trial > 0 else None
             self.config = wider
             try:
-                second = self._optimize(raw, targets, trainable, tagged)
+                second = self._optimize(raw, targets, trainable, tagged, probe)
             finally:
                 self.config = cfg
-            iou2 = self.input_iou(second.vertices, views, trainable)
-            keep = iou2 >= iou + cfg.escalate_margin
+            stopped_early = second.stopped == "trial"
+            iou2 = trial["input_iou"] if stopped_early else self.input_iou(second.vertices, views, trainable)
+            keep = not stopped_early and iou2 >= iou + cfg.escalate_margin
             stages.append({"keyframe_every": wider.keyframe_every, "lr_scale": cfg.escalate_lr_scale,
-                           "w_depth": wider.w_depth, "input_iou": iou2, "kept": keep})
+                           "w_depth": wider.w_depth, "input_iou": iou2, "kept": keep,
+                           **({"trial": trial} if trial else {}), "stopped_at_trial": stopped_early})
             if keep:
                 stages[0]["kept"] = False
                 second.history = result.history + second.history
@@ -365,8 +384,10 @@ class Refiner:
         return float(np.mean(ious))
 
     def _optimize(self, raw: np.ndarray, targets, trainable: np.ndarray,
-                  callback: Callable[[int, dict], None] | None) -> RefineResult:
-        """One refinement run of ``self.config`` from the raw frames."""
+                  callback: Callable[[int, dict], None] | None,
+                  probe: tuple[set[int], Callable[[int, np.ndarray], bool]] | None = None) -> RefineResult:
+        """One refinement run of ``self.config`` from the raw frames. ``probe``: after each of the given
+        step counts, ``fn(steps, frames [T, V, 3])`` sees the current frames and returns True to stop."""
         cfg = self.config
         start = time.perf_counter()
         num_frames = len(raw)
@@ -429,6 +450,12 @@ class Refiner:
             history.append(record)
             if callback is not None:
                 callback(it, record)
+            if probe is not None and it + 1 in probe[0]:
+                frames = raw.copy()
+                frames[trainable] = self._evaluate(model, raw_t, trainable).numpy()
+                if probe[1](it + 1, frames):
+                    stopped = "trial"
+                    break
             ema = record["total"] if ema is None else 0.8 * ema + 0.2 * record["total"]
             if (it + 1) % cfg.check_every == 0:
                 # only a fully unlocked curriculum gives comparable losses

@@ -208,8 +208,11 @@ def _report_md(report: dict) -> str:
         lines += ["", f"Escalation: the input-view IoU after refinement was {first['input_iou']:.3f}, below "
                   f"--escalate-iou; a second run with keyframes every {second['keyframe_every']} frames and "
                   f"learning rates x{second['lr_scale']:g}, depth-term weight {second.get('w_depth', 0):g} "
-                  f"(first run {first.get('w_depth', 0):g}), reached {second['input_iou']:.3f}, "
-                  + ("kept." if second["kept"] else "not enough of a gain: the first run was kept.")]
+                  f"(first run {first.get('w_depth', 0):g}), "
+                  + (f"was stopped after {second['trial']['steps']} steps (--escalate-trial) at {second['input_iou']:.3f}, "
+                     "below the first run: the first run was kept." if second.get("stopped_at_trial") else
+                     f"reached {second['input_iou']:.3f}, "
+                     + ("kept." if second["kept"] else "not enough of a gain: the first run was kept."))]
     elif stages:
         lines += ["", f"No escalation: the input-view IoU after refinement was {stages[0]['input_iou']:.3f}."]
     if report["refinement"].get("history_len"):

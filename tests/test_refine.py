@@ -168,6 +168,22 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
         RefineConfig(escalate_iou=1.5)
     with pytest.raises(InputError, match="escalate_w_depth"):
         RefineConfig(escalate_w_depth=-0.5)
+    # a wider run that moves less than the first (rates x 0.01) is stopped at its trial check, not kept
+    calls.clear()
+    slow = Refiner(v, f, c, RefineConfig(**{**base, "escalate_lr_scale": 0.01, "lr": 0.003, "lr_rotation": 0.003},
+                                         escalate_iou=0.99, escalate_trial=0.4, escalate_trial_slack=0.0))
+    result = slow.refine(raw, [view], callback=lambda it, rec: calls.append(it))
+    first, second = result.stages
+    assert first["kept"] and not second["kept"] and second["stopped_at_trial"], result.stages
+    assert second["trial"]["steps"] == 12 and second["input_iou"] < first["input_iou"] and len(calls) == 30 + 12
+    assert len(result.history) == 30 and result.stopped == "iterations"
+    # within the slack (here 1: any IoU) of the first run: it runs to the end (and is judged there)
+    lenient = Refiner(v, f, c, RefineConfig(**{**base, "escalate_lr_scale": 0.01, "lr": 0.003, "lr_rotation": 0.003},
+                                            escalate_iou=0.99, escalate_trial=0.4, escalate_trial_slack=1.0))
+    second = lenient.refine(raw, [view]).stages[1]
+    assert second["trial"]["steps"] == 12 and not second["stopped_at_trial"] and not second["kept"]
+    with pytest.raises(InputError, match="escalate_trial"):
+        RefineConfig(escalate_trial=1.5)
 
 
 def test_refine_retarget_mode_makes_raw_rigid_without_rendering():
