@@ -218,6 +218,13 @@ class RefineConfig:
             AUTO_REGULARIZED_FRAMES if num_frames > LONG_CLIP_FRAMES else 0)
         return min(wanted, max(0, num_frames - self.frames_per_iter))  # no more than the frames outside a batch
 
+    def escalated(self) -> "RefineConfig":
+        """The escalated (wider) run's settings: keyframed node corrections, learning rates scaled, its own
+        depth-term weight, and no further escalation."""
+        return replace(self, keyframe_every=self.escalate_keyframe_every, lr=self.lr * self.escalate_lr_scale,
+                       lr_rotation=self.lr_rotation * self.escalate_lr_scale, escalate_iou=0.0,
+                       w_depth=self.w_depth if self.escalate_w_depth < 0 else self.escalate_w_depth)
+
     @property
     def blur_sigmas(self) -> list[float]:
         """``silhouette_blur`` parsed (raises ValueError on text that is not numbers)."""
@@ -305,6 +312,20 @@ class Refiner:
             raise InputError(f"input views must share an aspect ratio, got sizes {sorted(sizes)}")
         return out
 
+    def prepare(self, views: list[View], num_frames: int) -> list:
+        """The image targets of ``views`` at the refinement size (none in retarget mode or without views),
+        loading the perceptual backbone when the image terms need it."""
+        cfg = self.config
+        if cfg.mode != "reconstruct" or not views:
+            return []
+        targets = self._targets(views, num_frames)
+        if cfg.w_perceptual > 0 and self._perceptual is None:
+            try:
+                self._perceptual = perceptual_from_spec(cfg.perceptual).eval()
+            except (OSError, ValueError, RuntimeError) as exc:
+                raise InputError(f"cannot load the perceptual backbone {cfg.perceptual!r}: {exc}") from None
+        return targets
+
     def refine(self, raw: np.ndarray, views: list[View], callback: Callable[[int, dict], None] | None = None) -> RefineResult:
         """Shape: raw [T, V, 3] (normalised space) -> :class:`RefineResult`."""
         cfg = self.config
@@ -318,13 +339,7 @@ class Refiner:
         trainable = np.arange(num_frames) if cfg.refine_frame0 else np.arange(1, num_frames)
         if cfg.iters == 0 or len(trainable) == 0:
             return RefineResult(raw.copy(), stopped="nothing to refine" if cfg.iters else "iterations")
-        image_terms = cfg.mode == "reconstruct" and bool(views)
-        targets = self._targets(views, num_frames) if image_terms else []
-        if image_terms and (cfg.w_perceptual > 0) and self._perceptual is None:
-            try:
-                self._perceptual = perceptual_from_spec(cfg.perceptual).eval()
-            except (OSError, ValueError, RuntimeError) as exc:
-                raise InputError(f"cannot load the perceptual backbone {cfg.perceptual!r}: {exc}") from None
+        targets = self.prepare(views, num_frames)
         result = self._optimize(raw, targets, trainable, callback)
         if not (targets and cfg.escalate_iou > 0):
             return result
@@ -332,9 +347,7 @@ class Refiner:
         stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
                    "kept": True}]
         if iou < cfg.escalate_iou:
-            wider = replace(cfg, keyframe_every=cfg.escalate_keyframe_every, lr=cfg.lr * cfg.escalate_lr_scale,
-                            lr_rotation=cfg.lr_rotation * cfg.escalate_lr_scale, escalate_iou=0.0,
-                            w_depth=cfg.w_depth if cfg.escalate_w_depth < 0 else cfg.escalate_w_depth)
+            wider = cfg.escalated()
 
             def tagged(it: int, record: dict) -> None:
                 record["stage"] = 1  # the history shows which run a step belongs to
@@ -398,7 +411,7 @@ class Refiner:
         raw_t = torch.as_tensor(raw)
         depth_ref = raw_t
         if cfg.w_depth > 0 and cfg.depth_reference == "start":
-            depth_ref = self._evaluate(model, raw_t, np.arange(num_frames))
+            depth_ref = torch.as_tensor(self._frames(model, raw, np.arange(num_frames)))
         groups = [{"params": [model.translation], "lr": cfg.lr}, {"params": [model.rotation], "lr": cfg.lr_rotation}]
         if model.residual is not None:
             groups.append({"params": [model.residual], "lr": cfg.lr_residual})
@@ -451,9 +464,7 @@ class Refiner:
             if callback is not None:
                 callback(it, record)
             if probe is not None and it + 1 in probe[0]:
-                frames = raw.copy()
-                frames[trainable] = self._evaluate(model, raw_t, trainable).numpy()
-                if probe[1](it + 1, frames):
+                if probe[1](it + 1, self._frames(model, raw, trainable)):
                     stopped = "trial"
                     break
             ema = record["total"] if ema is None else 0.8 * ema + 0.2 * record["total"]
@@ -479,16 +490,19 @@ class Refiner:
         if stopped == "diverged" and not math.isfinite(best[0]):
             # no finite iterate was ever checked: give the raw frames back untouched
             return RefineResult(raw.copy(), history, 0, restores, stopped, time.perf_counter() - start)
-        out = raw.copy()
-        out[trainable] = self._evaluate(model, raw_t, trainable).numpy()
-        return RefineResult(out, history, best[1], restores, stopped, time.perf_counter() - start)
+        return RefineResult(self._frames(model, raw, trainable), history, best[1], restores, stopped,
+                            time.perf_counter() - start)
 
     @staticmethod
-    def _evaluate(model: DeformationGraph, raw: torch.Tensor, frames: np.ndarray) -> torch.Tensor:
-        """The model's ``frames`` [N, V, 3], without gradients, 16 frames at a time."""
+    def _frames(model: DeformationGraph, raw: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """All frames [T, V, 3]: the model's at ``frames`` (without gradients, 16 at a time), raw elsewhere."""
+        out = raw.copy()
+        raw_t = torch.as_tensor(raw)
         with torch.no_grad():
-            return torch.cat([model(raw[torch.as_tensor(chunk)], torch.as_tensor(chunk))
-                              for chunk in np.array_split(frames, max(1, len(frames) // 16))])
+            for chunk in np.array_split(frames, max(1, len(frames) // 16)):
+                ids = torch.as_tensor(chunk)
+                out[chunk] = model(raw_t[ids], ids).numpy()
+        return out
 
     def _weights(self) -> dict[str, float]:
         c = self.config

@@ -10,7 +10,6 @@ trial check off, and prints one line per probe: case, steps, input IoU, seconds.
 import argparse
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,6 @@ import torch
 
 from refine import benchmark as B
 from refine.optimize import RefineConfig, Refiner, View
-from regularizers.perceptual import perceptual_from_spec
 from render.camera import default_camera
 
 
@@ -31,21 +29,17 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_flush_denormal(True)
     cfg = RefineConfig(iters=args.iters)
-    wider = replace(cfg, keyframe_every=cfg.escalate_keyframe_every, lr=cfg.lr * cfg.escalate_lr_scale,
-                    lr_rotation=cfg.lr_rotation * cfg.escalate_lr_scale, w_depth=cfg.escalate_w_depth,
-                    escalate_iou=0.0)
+    wider = cfg.escalated()
     out = {}
     for name in args.cases.split(","):
         for case_name, build in B.cases(256, B.DEFAULT_ASSETS_DIR, only=[name]):
             case = build()
             raw = B.raw_method(case)
             gt = case.gt
-            refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, cfg)
+            refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, wider)
             views = [View(default_camera(256, 256), case.video, case.masks)]
             trainable = np.arange(1, len(raw))
-            targets = refiner._targets(views, len(raw))
-            refiner._perceptual = perceptual_from_spec(cfg.perceptual).eval()
-            refiner.config = wider
+            targets = refiner.prepare(views, len(raw))
             probes, start = [], time.time()
 
             def probe(steps: int, frames: np.ndarray) -> bool:
