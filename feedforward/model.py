@@ -60,6 +60,15 @@ class NetworkConfig:
     """Spacing of that grid in pixels of the network's input size."""
     predict_offsets: bool = True
     """Predict offsets from the rest pose (zero-initialised head) instead of absolute positions."""
+    global_motion: bool = True
+    """A learned pose token per frame reads out the frame's rigid motion (rotation and translation about
+    the reference surface's centroid, zero-initialised to the identity); the per-vertex offsets are then
+    residuals in the moving body's frame. Per-frame rigid motion carries most of the displacement of the
+    training data (docs/network.md)."""
+    silhouette_moments: bool = True
+    """With ``global_motion``: the pose token also gets the frame's foreground moments (area, centroid,
+    second moments, and their change from frame 0; foreground = not the black background), direct
+    evidence of where the object went."""
     decode_chunk: int = 4096
     """Vertices decoded per chunk."""
     window: int = 256
@@ -71,15 +80,20 @@ class NetworkConfig:
     def paper(cls) -> "NetworkConfig":
         """The paper's sizes: d = 768, K = 64, 4 shape layers, L = 16, 4096 points, DINOv2 ViT-B/14 at 224."""
         return cls(width=768, heads=12, shape_tokens=64, shape_layers=4, blocks=16, points=4096,
-                   image_size=224, patch=14, image_encoder="dinov2")
+                   image_size=224, patch=14, image_encoder="dinov2", global_motion=False, silhouette_moments=False)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict) -> "NetworkConfig":
+        """The config a checkpoint stored; switches it predates take the value they had before they existed."""
         known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in known})
+        return cls(**(LEGACY_DEFAULTS | {k: v for k, v in data.items() if k in known}))
+
+
+LEGACY_DEFAULTS = {"global_motion": False, "silhouette_moments": False}
+"""Values of later switches for configs saved before them (they were off then)."""
 
 
 def sinusoidal(positions: torch.Tensor, dim: int) -> torch.Tensor:
@@ -89,6 +103,45 @@ def sinusoidal(positions: torch.Tensor, dim: int) -> torch.Tensor:
     angles = positions.float()[..., None] * freqs
     out = torch.cat([angles.sin(), angles.cos()], dim=-1)
     return F.pad(out, (0, dim - 2 * half))
+
+
+def rotation_6d(raw: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices from the continuous 6D representation (Zhou et al. 2019), offset so that zeros give
+    the identity: the two columns e_x + a, e_y + b, orthonormalised by Gram-Schmidt. [..., 6] -> [..., 3, 3]."""
+    a = raw[..., :3] + raw.new_tensor([1.0, 0.0, 0.0])
+    b = raw[..., 3:] + raw.new_tensor([0.0, 1.0, 0.0])
+    x = F.normalize(a, dim=-1)
+    y = F.normalize(b - (x * b).sum(-1, keepdim=True) * x, dim=-1)
+    return torch.stack([x, y, torch.cross(x, y, dim=-1)], dim=-1)
+
+
+MOMENTS = 6
+"""Foreground moments per frame: area, centroid x and y, second central moments xx, yy, xy."""
+MOMENT_SCALE = (0.08, 0.07, 0.07, 0.035, 0.04, 0.009, 0.0135, 0.046, 0.049, 0.016, 0.021, 0.0082, 0.115)
+"""Typical spread of each moment feature over training windows (standard deviations measured on 80 training
+clips, docs/network.md): the features are divided by it so that the pose head sees unit-sized inputs (with
+inputs of 0.01, AdamW at lr 4e-4 needs thousands of steps to grow the weights that read them)."""
+
+
+def moment_features(frames: torch.Tensor, threshold: float = 0.05) -> torch.Tensor:
+    """Foreground moments of every frame and their change from frame 0 (plus the log area ratio); the
+    foreground is soft, min(1, max channel / threshold), on the black background of the input contract.
+    Coordinates in [-1, 1] (x right, y down). Shape: [B, T, 3, H, W] -> [B, T, 2 * MOMENTS + 1]."""
+    b, t, _, h, w = frames.shape
+    fg = (frames.float().amax(dim=2) / threshold).clamp(0, 1)  # [B, T, H, W]
+    ys = (torch.arange(h, device=frames.device, dtype=fg.dtype) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, device=frames.device, dtype=fg.dtype) + 0.5) / w * 2 - 1
+    mass = fg.sum(dim=(2, 3)).clamp_min(1e-3)
+    area = fg.mean(dim=(2, 3))
+    cx = (fg * xs).sum(dim=(2, 3)) / mass
+    cy = (fg * ys[:, None]).sum(dim=(2, 3)) / mass
+    dx, dy = xs - cx[..., None, None], ys[:, None] - cy[..., None, None]
+    sxx = (fg * dx * dx).sum(dim=(2, 3)) / mass
+    syy = (fg * dy * dy).sum(dim=(2, 3)) / mass
+    sxy = (fg * dx * dy).sum(dim=(2, 3)) / mass
+    m = torch.stack([area, cx, cy, sxx, syy, sxy], dim=-1)  # [B, T, 6]
+    log_ratio = torch.log((area + 1e-4) / (area[:, :1] + 1e-4))
+    return torch.cat([m, m - m[:, :1], log_ratio[..., None]], dim=-1)
 
 
 class PointEmbed(nn.Module):
@@ -241,13 +294,29 @@ class MotionNetwork(nn.Module):
         if config.predict_offsets:
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
+        if config.global_motion:
+            if not config.predict_offsets:
+                raise ValueError("global_motion needs predict_offsets (the offsets become body-frame residuals)")
+            self.pose_token = nn.Parameter(torch.randn(d) * 0.02)
+            moments = 2 * MOMENTS + 1 if config.silhouette_moments else 0
+            self.pose_norm = nn.LayerNorm(d)
+            self.pose_head = nn.Sequential(nn.Linear(d + moments, d), nn.GELU(), nn.Linear(d, 9))
+            nn.init.zeros_(self.pose_head[-1].weight)
+            nn.init.zeros_(self.pose_head[-1].bias)
+            self.moment_proj = nn.Linear(moments, d) if moments else None
+            self.register_buffer("moment_scale", torch.tensor(MOMENT_SCALE), persistent=False)
+        else:
+            if config.silhouette_moments:
+                raise ValueError("silhouette_moments needs global_motion (they feed the pose token)")
+            self.pose_token = self.pose_norm = self.pose_head = self.moment_proj = None
 
     # --- encoding --------------------------------------------------------------------------------
     def encode(self, video: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, colors: torch.Tensor):
-        """Motion tokens per frame and the frame-0 feature map.
+        """Motion tokens per frame, the frame-0 feature map, the input frames and the per-frame rigid motion.
 
         Shape: video [B, T, 3, H, W]; points, normals, colors [B, N, 3] (surface samples of the reference)
-        -> (motion [B, T, K, d], fmap0 [B, d, h, w], frames [B, T, 3, S, S] resized to the input size)."""
+        -> (motion [B, T, K, d], fmap0 [B, d, h, w], frames [B, T, 3, S, S] resized to the input size,
+        pose: None, or (rotations [B, T, 3, 3], translations [B, T, 3], centroid [B, 3]))."""
         b, t = video.shape[:2]
         c = self.config
         shape = self.shape_encoder(self.point_embed(points, normals, colors))  # [B, K, d]
@@ -263,8 +332,15 @@ class MotionNetwork(nn.Module):
         d = c.width
         spatial = torch.cat([sinusoidal(ys.flatten(), d // 2), sinusoidal(xs.flatten(), d - d // 2)], dim=-1)
         temporal = sinusoidal(torch.arange(t, device=video.device), d)  # [T, d]
-        tokens = torch.cat([shape[:, None].expand(b, t, -1, -1) + self.token_type[0],
-                            patches + spatial[:p] + self.token_type[1]], dim=2)  # [B, T, K + P, d]
+        parts = [shape[:, None].expand(b, t, -1, -1) + self.token_type[0], patches + spatial[:p] + self.token_type[1]]
+        moments = None
+        if self.pose_token is not None:
+            pose_in = self.pose_token.expand(b, t, 1, d)
+            if self.moment_proj is not None:
+                moments = moment_features(frames.view(b, t, *frames.shape[1:])) / self.moment_scale
+                pose_in = pose_in + self.moment_proj(moments)[:, :, None]
+            parts.append(pose_in)
+        tokens = torch.cat(parts, dim=2)  # [B, T, K + P (+ 1), d]
         tokens = tokens + temporal[None, :, None]
         if c.reference_token:
             tokens = torch.cat([tokens[:, :1] + self.reference, tokens[:, 1:]], dim=1)
@@ -276,15 +352,24 @@ class MotionNetwork(nn.Module):
                 tokens = self.frame_blocks[k](tokens.reshape(b * t, n, d)).view(b, t, n, d)
         k_tokens = c.shape_tokens
         fmap0 = fmap.view(b, t, *fmap.shape[1:])[:, 0]
-        return tokens[:, :, :k_tokens], fmap0, frames.view(b, t, *frames.shape[1:])
+        pose = None
+        if self.pose_head is not None:
+            features = self.pose_norm(tokens[:, :, -1])
+            if moments is not None:  # also straight to the head, past the attention blocks' LayerNorms
+                features = torch.cat([features, moments.to(features.dtype)], dim=-1)
+            with torch.autocast(video.device.type, enabled=False):  # the pose in fp32 (bf16 would round it)
+                raw = self.pose_head(features.float())  # [B, T, 9]
+            pose = (rotation_6d(raw[..., :6]), raw[..., 6:], points.mean(1).float())
+        return tokens[:, :, :k_tokens], fmap0, frames.view(b, t, *frames.shape[1:]), pose
 
     # --- decoding --------------------------------------------------------------------------------
     def decode(self, motion: torch.Tensor, fmap0: torch.Tensor, vertices: torch.Tensor, normals: torch.Tensor,
-               colors: torch.Tensor, uv: torch.Tensor | None = None, frames: torch.Tensor | None = None) -> torch.Tensor:
+               colors: torch.Tensor, uv: torch.Tensor | None = None, frames: torch.Tensor | None = None,
+               pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Positions of query vertices in every frame.
 
         Shape: motion [B, T, K, d]; vertices/normals/colors [B, V, 3] (rest pose); uv [B, V, 2] projections
-        into frame 0 in [-1, 1] (x right, y down) or None -> [B, T, V, 3]."""
+        into frame 0 in [-1, 1] (x right, y down) or None; pose from ``encode`` -> [B, T, V, 3]."""
         out = []
         for start in range(0, vertices.shape[1], self.config.decode_chunk):
             sl = slice(start, start + self.config.decode_chunk)
@@ -295,7 +380,15 @@ class MotionNetwork(nn.Module):
             if self.frame_pixel_proj is not None and uv is not None and frames is not None:
                 q = q[:, None] + self.frame_pixel_proj(self._frame_pixels(frames, uv[:, sl]))  # [B, T, v, d]
             delta = self.head(self.decoder(q, motion))  # [B, T, v, 3]
-            out.append(vertices[:, None, sl] + delta if self.config.predict_offsets else delta)
+            if not self.config.predict_offsets:
+                out.append(delta)
+            elif pose is None:
+                out.append(vertices[:, None, sl] + delta)
+            else:  # R_t (x + delta - c) + c + t_t
+                rot, trans, centre = pose
+                local = vertices[:, None, sl].float() + delta.float() - centre[:, None, None]
+                moved = (rot[:, :, None] * local[..., None, :]).sum(-1)  # elementwise: fp32 under autocast too
+                out.append(moved + (centre[:, None] + trans)[:, :, None])
         return torch.cat(out, dim=2)
 
     def _frame_pixels(self, frames: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
@@ -312,8 +405,8 @@ class MotionNetwork(nn.Module):
         return torch.cat([colours, colours - colours[:, :1]], dim=-1)
 
     def forward(self, video, points, point_normals, point_colors, vertices, normals, colors, uv=None):
-        motion, fmap0, frames = self.encode(video, points, point_normals, point_colors)
-        return self.decode(motion, fmap0, vertices, normals, colors, uv, frames)
+        motion, fmap0, frames, pose = self.encode(video, points, point_normals, point_colors)
+        return self.decode(motion, fmap0, vertices, normals, colors, uv, frames, pose)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

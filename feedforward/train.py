@@ -24,6 +24,8 @@ import torch
 import torch.distributed as dist
 
 from render.camera import default_camera
+from render.errors import InputError
+from render.io.atomic import atomic_path
 
 from .checkpoint import load_model, load_optimizer, save_model, save_optimizer
 from .data.clips import ClipCache, ClipConfig, TrainingSample, WindowDataset, collate, training_config
@@ -114,17 +116,52 @@ def _distributed() -> tuple[int, int]:
     return 0, 1
 
 
-def validate(model: MotionNetwork, paths: list[Path], config: TrainConfig, device) -> float:
+def validate(model: MotionNetwork | None, paths: list[Path], config: TrainConfig, device) -> float:
+    """Mean Rec MSE over one fixed window per validation clip; ``model=None`` scores the static baseline
+    (every frame is the window's first)."""
     ds = WindowDataset(paths, points=config.tracked_points, length=config.window, strides=config.strides,
                        seed=12345)
-    model.eval()
+    if model is not None:
+        model.eval()
     losses = []
     with torch.no_grad():
         for i in range(len(ds)):
             inputs, target = batch_inputs(collate([ds[i]]), config.network, device)
-            losses.append(float(rec_mse(model(*inputs), target)))
-    model.train()
+            pred = target[:, :1].expand_as(target) if model is None else model(*inputs)
+            losses.append(float(rec_mse(pred, target)))
+    if model is not None:
+        model.train()
     return float(np.mean(losses))
+
+
+def plot_curve(log_path: str | Path, png_path: str | Path, static: float | None = None) -> None:
+    """The training curve: training loss (raw and a 50-step running mean), validation Rec MSE and the static
+    baseline's, on a log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in Path(log_path).read_text().splitlines() if line.strip()]
+    steps = np.array([r["step"] for r in rows])
+    loss = np.array([r["loss"] for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(steps, loss, color="0.8", lw=0.5, label="training loss")
+    if len(loss) >= 50:
+        ax.plot(steps[49:], np.convolve(loss, np.ones(50) / 50, mode="valid"), color="0.4", label="training loss, 50-step mean")
+    val = [(r["step"], r["val_rec_mse"]) for r in rows if "val_rec_mse" in r]
+    if val:
+        ax.plot(*zip(*val), "o-", color="C0", label="validation Rec MSE")
+    if static is not None:
+        ax.axhline(static, color="C3", ls="--", label="validation, static baseline")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("Rec MSE")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(png_path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
 
 
 def train(config: TrainConfig, log=print) -> Path:
@@ -144,11 +181,16 @@ def train(config: TrainConfig, log=print) -> Path:
     val_paths = [cache.get(training_config(i, offset=VALIDATION_SEED_OFFSET))
                  for i in range(config.validation_clips)] if rank == 0 else []
 
+    static = validate(None, val_paths, config, device) if rank == 0 else None
     model = MotionNetwork(config.network).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
     step, best, history = 0, math.inf, []
     if config.resume and (out / "last.safetensors").is_file() and (out / "optimizer.safetensors").is_file():
         state, _ = load_model(out / "last.safetensors", device=str(device))
+        if state.config != config.network:
+            changed = sorted(k for k, v in config.network.to_dict().items() if state.config.to_dict()[k] != v)
+            raise InputError(f"{out} holds a run of another network ({', '.join(changed)} differ); "
+                             "give the same --net-* options or another --out")
         model.load_state_dict(state.state_dict())
         extra = load_optimizer(out / "optimizer.safetensors", optimizer)
         step, best, history = extra["step"], extra["best"], extra["history"]
@@ -182,17 +224,19 @@ def train(config: TrainConfig, log=print) -> Path:
             record["val_rec_mse"] = validate(model, val_paths, config, device)
             history.append(record)
             meta = {"step": step, "train": asdict(config) | {"network": config.network.to_dict()},
-                    "val_rec_mse": record["val_rec_mse"]}
+                    "val_rec_mse": record["val_rec_mse"], "val_static_rec_mse": static}
             save_model(out / "last.safetensors", model, meta)
             if record["val_rec_mse"] < best:
                 best = record["val_rec_mse"]
                 save_model(out / "best.safetensors", model, meta)
             save_optimizer(out / "optimizer.safetensors", optimizer, {"step": step, "best": best, "history": history})
-            log(f"step {step}: loss {record['loss']:.5f}, val Rec MSE {record['val_rec_mse']:.5f}, "
-                f"{record['seconds']:.0f} s")
+            log(f"step {step}: loss {record['loss']:.5f}, val Rec MSE {record['val_rec_mse']:.5f} "
+                f"(static {static:.5f}), {record['seconds']:.0f} s")
         if rank == 0:
             with open(out / "log.jsonl", "a") as fh:
                 fh.write(json.dumps(record) + "\n")
+            if "val_rec_mse" in record:
+                plot_curve(out / "log.jsonl", out / "curve.png", static)
     if world > 1:
         dist.barrier()
     return out

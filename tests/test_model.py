@@ -47,6 +47,64 @@ def test_untrained_network_is_the_static_baseline():
     torch.testing.assert_close(out, inputs[4][:, None].expand(-1, 5, -1, -1))
 
 
+def test_rotation_6d_gives_proper_rotations_and_identity_at_zero():
+    from feedforward.model import rotation_6d
+
+    torch.testing.assert_close(rotation_6d(torch.zeros(6)), torch.eye(3))
+    r = rotation_6d(torch.randn(100, 6, generator=torch.Generator().manual_seed(0)))
+    torch.testing.assert_close(r.transpose(-1, -2) @ r, torch.eye(3).expand(100, 3, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(r), torch.ones(100), atol=1e-5, rtol=0)
+
+
+GLOBAL = replace(TINY, global_motion=True, silhouette_moments=True)
+PLAIN = replace(TINY, global_motion=False, silhouette_moments=False)
+
+
+def test_configs_saved_before_the_global_motion_switches_load_without_them():
+    old = {k: v for k, v in PLAIN.to_dict().items() if k not in ("global_motion", "silhouette_moments")}
+    assert NetworkConfig.from_dict(old) == PLAIN
+    assert NetworkConfig.from_dict(GLOBAL.to_dict()) == GLOBAL
+    with pytest.raises(ValueError):
+        MotionNetwork(replace(PLAIN, silhouette_moments=True))
+
+
+def test_global_motion_head_starts_static_and_moves_rigidly_about_the_centroid():
+    inputs = _inputs(2, 4, 30, GLOBAL)
+    model = MotionNetwork(GLOBAL)
+    torch.testing.assert_close(model(*inputs), inputs[4][:, None].expand(-1, 4, -1, -1))  # untrained: static
+    # a pose-head bias of a quarter turn about z and a shift: every vertex moves by that rigid motion
+    # about the shape points' centroid, and nothing else (the residual head is still zero)
+    with torch.no_grad():
+        model.pose_head[-1].bias.copy_(torch.tensor([-1.0, 1.0, 0, -1.0, -1.0, 0, 0.1, -0.2, 0.3]))
+    out = model(*inputs)
+    centre = inputs[1].mean(1)[:, None]
+    rz = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    expected = (inputs[4] - centre) @ rz.T + centre + torch.tensor([0.1, -0.2, 0.3])
+    torch.testing.assert_close(out, expected[:, None].expand(-1, 4, -1, -1), atol=1e-5, rtol=0)
+    # the pose reaches the loss: its zero-initialised output layer gets gradients
+    out.square().sum().backward()
+    assert model.pose_head[-1].weight.grad.abs().sum() > 0
+
+
+def test_moment_features_locate_the_foreground():
+    from feedforward.model import moment_features
+
+    frames = torch.zeros(1, 2, 3, 40, 40)
+    frames[0, 0, 1, 10:20, 10:20] = 0.5  # a 10 px square, centre (15, 15) px
+    frames[0, 1, 0, 20:40, 0:20] = 0.3   # a 20 px square, centre (10, 30) px
+    f = moment_features(frames)[0]
+    px = lambda c: c / 20 - 1  # a position in pixels from the left/top edge, in [-1, 1]
+    torch.testing.assert_close(f[:, 0], torch.tensor([100 / 1600, 400 / 1600]))
+    torch.testing.assert_close(f[0, 1:3], torch.tensor([px(15), px(15)]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(f[1, 1:3], torch.tensor([px(10), px(30)]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(f[1, 6:9], f[1, :3] - f[0, :3])
+    var = lambda n: (n * n - 1) / 12 * (2 / 40) ** 2  # variance of n pixel centres, in [-1, 1] units
+    torch.testing.assert_close(f[:, 3:5], torch.tensor([[var(10), var(10)], [var(20), var(20)]]), rtol=1e-4, atol=0)
+    torch.testing.assert_close(f[:, 5], torch.zeros(2), atol=1e-6, rtol=0)
+    torch.testing.assert_close(f[1, -1], torch.log(torch.tensor((0.25 + 1e-4) / (0.0625 + 1e-4))))
+    assert torch.isfinite(moment_features(torch.zeros(1, 3, 3, 8, 8))).all()  # empty frames stay finite
+
+
 def test_paper_configuration_is_constructible():
     paper = NetworkConfig.paper()
     assert (paper.width, paper.shape_tokens, paper.blocks, paper.points) == (768, 64, 16, 4096)
@@ -89,20 +147,21 @@ def test_windows_are_stitched_in_order():
     np.testing.assert_array_equal(a[0], v)  # frame 0 is the reference mesh
 
 
-def test_checkpoint_round_trip(tmp_path):
-    model = MotionNetwork(TINY)
+@pytest.mark.parametrize("config", [PLAIN, GLOBAL], ids=["offsets", "global-motion"])
+def test_checkpoint_round_trip(tmp_path, config):
+    model = MotionNetwork(config)
     for p in model.parameters():
         torch.nn.init.normal_(p, std=0.1)
     save_model(tmp_path / "m.safetensors", model, {"note": "x"})
     back, extra = load_model(tmp_path / "m.safetensors")
-    assert extra == {"note": "x"} and back.config == TINY
+    assert extra == {"note": "x"} and back.config == config
     inputs = _inputs(1, 3, 20)
     torch.testing.assert_close(back(*inputs), model.eval()(*inputs))
     opt = torch.optim.AdamW(model.parameters())
     model(*inputs).sum().backward()
     opt.step()
     save_optimizer(tmp_path / "o.safetensors", opt, {"step": 1})
-    opt2 = torch.optim.AdamW(MotionNetwork(TINY).parameters())
+    opt2 = torch.optim.AdamW(MotionNetwork(config).parameters())
     assert load_optimizer(tmp_path / "o.safetensors", opt2) == {"step": 1}
     torch.testing.assert_close(opt2.state_dict()["state"][0]["exp_avg"], opt.state_dict()["state"][0]["exp_avg"])
     (tmp_path / "bad.safetensors").write_bytes(b"garbage")
@@ -130,11 +189,21 @@ def test_short_training_lowers_the_loss(tmp_path):
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     first, last = np.mean([r["loss"] for r in log[:5]]), np.mean([r["loss"] for r in log[-5:]])
     assert last < 0.8 * first, (first, last)
-    assert (tmp_path / "run" / "best.safetensors").is_file()
+    assert (tmp_path / "run" / "best.safetensors").is_file() and (tmp_path / "run" / "curve.png").is_file()
+    from feedforward.checkpoint import read_metadata
+
+    extra = read_metadata(tmp_path / "run" / "best.safetensors")["extra"]
+    assert extra["val_static_rec_mse"] > 0 and np.isfinite(extra["val_rec_mse"])
     # resuming continues from the saved step
     T.train(T.config_from_args(_tiny_train_args(tmp_path, 42)), log=lambda *a: None)
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log[-2:]] == [41, 42]
+    # resuming with another network is a clear error, not a state-dict traceback
+    from render.errors import InputError
+
+    with pytest.raises(InputError, match="global_motion"):
+        T.train(T.config_from_args(_tiny_train_args(tmp_path, 44) + ["--net-global-motion", "false",
+                                                                      "--net-silhouette-moments", "false"]))
 
 
 @pytest.mark.timeout(300)

@@ -28,7 +28,7 @@ def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_ou
     gt = held_out_case.gt.vertices
     raw = metrics.trajectory_errors(raw_method(held_out_case), gt)["rec_mse"]
     static = metrics.trajectory_errors(static_method(held_out_case), gt)["rec_mse"]
-    assert raw < static, (raw, static)
+    assert raw < 0.8 * static, (raw, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
 
 
 def test_trained_windows_join_without_jumps(held_out_case):
