@@ -20,6 +20,9 @@ from .model import MotionNetwork
 from .surface import interpolate, sample_surface
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_small.safetensors"
+POSE_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_pose.safetensors"
+"""The network with the per-frame rigid-motion head: better raw output on the training families, not the
+default (the refinement measured worse from it; docs/network.md)."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:

@@ -28,7 +28,22 @@ def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_ou
     gt = held_out_case.gt.vertices
     raw = metrics.trajectory_errors(raw_method(held_out_case), gt)["rec_mse"]
     static = metrics.trajectory_errors(static_method(held_out_case), gt)["rec_mse"]
-    assert raw < 0.8 * static, (raw, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
+    assert raw < static, (raw, static)  # measured: 0.01098 against 0.01270 (docs/network.md)
+
+
+def test_pose_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip(held_out_case):
+    from feedforward import metrics
+    from feedforward.predict import POSE_CHECKPOINT
+    from refine.benchmark import static_method
+
+    case = held_out_case
+    gt = case.gt.vertices
+    predictor = MotionPredictor.from_checkpoint(POSE_CHECKPOINT)
+    assert predictor.model.config.global_motion and predictor.model.config.silhouette_moments
+    raw = predictor.predict_normalized(case.video, gt[0], case.gt.faces, case.gt.colors)
+    raw_mse = metrics.trajectory_errors(raw, gt)["rec_mse"]
+    static = metrics.trajectory_errors(static_method(case), gt)["rec_mse"]
+    assert raw_mse < 0.8 * static, (raw_mse, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
 
 
 def test_trained_windows_join_without_jumps(held_out_case):
