@@ -324,6 +324,7 @@ class MotionNetwork(nn.Module):
         if frames.shape[-1] != c.image_size or frames.shape[-2] != c.image_size:
             frames = F.interpolate(frames, size=(c.image_size, c.image_size), mode="bilinear", align_corners=False)
         patches, fmap = self.image_encoder(frames)  # [B*T, P, d]
+        clip = frames.view(b, t, *frames.shape[1:])  # [B, T, 3, S, S]
         p = patches.shape[1]
         patches = patches.view(b, t, p, -1)
         side = int(round(math.sqrt(p)))
@@ -337,7 +338,7 @@ class MotionNetwork(nn.Module):
         if self.pose_token is not None:
             pose_in = self.pose_token.expand(b, t, 1, d)
             if self.moment_proj is not None:
-                moments = moment_features(frames.view(b, t, *frames.shape[1:])) / self.moment_scale
+                moments = moment_features(clip) / self.moment_scale
                 pose_in = pose_in + self.moment_proj(moments)[:, :, None]
             parts.append(pose_in)
         tokens = torch.cat(parts, dim=2)  # [B, T, K + P (+ 1), d]
@@ -360,7 +361,7 @@ class MotionNetwork(nn.Module):
             with torch.autocast(video.device.type, enabled=False):  # the pose in fp32 (bf16 would round it)
                 raw = self.pose_head(features.float())  # [B, T, 9]
             pose = (rotation_6d(raw[..., :6]), raw[..., 6:], points.mean(1).float())
-        return tokens[:, :, :k_tokens], fmap0, frames.view(b, t, *frames.shape[1:]), pose
+        return tokens[:, :, :k_tokens], fmap0, clip, pose
 
     # --- decoding --------------------------------------------------------------------------------
     def decode(self, motion: torch.Tensor, fmap0: torch.Tensor, vertices: torch.Tensor, normals: torch.Tensor,

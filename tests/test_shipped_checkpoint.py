@@ -21,29 +21,31 @@ def held_out_case():
     return procedural_case(AssetConfig(41, "hexapod", "walk", 24, resolution=40, yaw_deg=30), ["held_out_shape"], 96)
 
 
-def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_out_case):
+def _raw_and_static(case, checkpoint):
+    """Rec MSE of a checkpoint's raw prediction and of the static baseline on ``case``."""
     from feedforward import metrics
-    from refine.benchmark import raw_method, static_method
+    from refine.benchmark import static_method
 
-    gt = held_out_case.gt.vertices
-    raw = metrics.trajectory_errors(raw_method(held_out_case), gt)["rec_mse"]
-    static = metrics.trajectory_errors(static_method(held_out_case), gt)["rec_mse"]
+    gt = case.gt.vertices
+    predictor = MotionPredictor.from_checkpoint(checkpoint)
+    raw = predictor.predict_normalized(case.video, gt[0], case.gt.faces, case.gt.colors)
+    return (metrics.trajectory_errors(raw, gt)["rec_mse"], metrics.trajectory_errors(static_method(case), gt)["rec_mse"],
+            predictor.model.config)
+
+
+def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_out_case):
+    from feedforward.predict import SHIPPED_CHECKPOINT
+
+    raw, static, _ = _raw_and_static(held_out_case, SHIPPED_CHECKPOINT)
     assert raw < static, (raw, static)  # measured: 0.01098 against 0.01270 (docs/network.md)
 
 
 def test_pose_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip(held_out_case):
-    from feedforward import metrics
     from feedforward.predict import POSE_CHECKPOINT
-    from refine.benchmark import static_method
 
-    case = held_out_case
-    gt = case.gt.vertices
-    predictor = MotionPredictor.from_checkpoint(POSE_CHECKPOINT)
-    assert predictor.model.config.global_motion and predictor.model.config.silhouette_moments
-    raw = predictor.predict_normalized(case.video, gt[0], case.gt.faces, case.gt.colors)
-    raw_mse = metrics.trajectory_errors(raw, gt)["rec_mse"]
-    static = metrics.trajectory_errors(static_method(case), gt)["rec_mse"]
-    assert raw_mse < 0.8 * static, (raw_mse, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
+    raw, static, config = _raw_and_static(held_out_case, POSE_CHECKPOINT)
+    assert config.global_motion and config.silhouette_moments
+    assert raw < 0.8 * static, (raw, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
 
 
 def test_trained_windows_join_without_jumps(held_out_case):

@@ -18,14 +18,15 @@ import torch
 from feedforward.data.clips import ClipCache, ClipConfig, WindowDataset, training_config
 from feedforward.model import moment_features
 from feedforward.train import VALIDATION_SEED_OFFSET
+from regularizers.arap import rotation_from_covariance
 
 
 def rigid(ref: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``ref`` moved by the rotation and translation that best fit ``target`` (Kabsch). [N, 3] each."""
+    """``ref`` moved by the rotation and translation that best fit ``target`` (the ARAP regulariser's
+    Procrustes). [N, 3] each."""
     a, b = ref - ref.mean(0), target - target.mean(0)
-    u, _, vt = np.linalg.svd(a.T @ b)
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    return a @ (u @ d @ vt) + target.mean(0)
+    rot = rotation_from_covariance(torch.from_numpy((a.T @ b).astype(np.float64)), 1e-12).numpy()
+    return a @ rot.T + target.mean(0)
 
 
 def rec(pred: np.ndarray, gt: np.ndarray) -> float:
