@@ -130,7 +130,7 @@ def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np
         refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, RefineConfig(**(overrides or {})))
         size = case.video.shape[1]
         result = refiner.refine(raw, [View(default_camera(size, size), case.video, case.masks)])
-        method.last_info = {"stages": result.stages} if result.stages else None
+        method.last_info = {k: v for k, v in (("stages", result.stages), ("start", result.start)) if v} or None
         return result.vertices
 
     method.overrides = dict(overrides or {})
@@ -150,6 +150,17 @@ def _variant(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
 METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "static": static_method, "raw": raw_method, "refined": refine_method(),
     "refined_no_escalation": _variant({}),
+    "refined_start_auto": refine_method({"start": "auto"}),
+    "refined_size256": refine_method({"size": 256}),
+    "refined_size256_start_auto": refine_method({"size": 256, "start": "auto"}),
+    "refined_nodes64_start_auto": refine_method({"nodes": 64, "start": "auto"}),
+    "refined_blur0": refine_method({"silhouette_blur": "0"}),
+    "refined_blur02": refine_method({"silhouette_blur": "0,2"}),
+    "refined_blur0_start_static": refine_method({"silhouette_blur": "0", "start": "static"}),
+    "refined_arap003": refine_method({"w_arap": 0.03}),
+    "refined_arap001": refine_method({"w_arap": 0.01}),
+    "refined_arap_robust002": refine_method({"arap_robust": 0.02}),
+    "refined_arap_robust01": refine_method({"arap_robust": 0.1}),
     "refined_depth10": refine_method({"w_depth": 10.0}),
     "refined_depth1": refine_method({"w_depth": 1.0}),
     "refined_depth10_start": refine_method({"w_depth": 10.0, "depth_reference": "start"}),

@@ -96,6 +96,9 @@ class RefineConfig:
     """Weight of the SSIM loss (kornia, (1 - SSIM) / 2)."""
     w_arap: float = 0.1
     """Weight of ARAP against the rest pose (cotangent weights, Procrustes rotations)."""
+    arap_robust: float = 0.0
+    """Robust ARAP (``regularizers.arap.arap_energy``): each vertex's one-ring costs c log(1 + x / c) of its
+    relative energy x instead of x, with c this value; 0: the plain energy."""
     w_arap_temporal: float = 0.0
     """Weight of ARAP between consecutive frames."""
     w_velocity: float = 0.0
@@ -121,9 +124,18 @@ class RefineConfig:
     """Extra frames per step that get only the regularisers (ARAP, smoothness, prior), no rendering: cheap
     coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch; -1, auto:
     16 on clips longer than 64 frames, else 0; measured in docs/refinement.md)."""
+    start: str = "raw"
+    """What the refinement starts from: ``raw`` (the network's frames), ``static`` (the reference mesh in
+    every frame) or ``auto``: the static start where, on the input views, it fits the silhouettes better
+    than the raw frames by more than ``start_margin`` (mean IoU at 256 px over the refined frames), else the
+    raw frames. Whatever the start, the Laplacian and prior terms measure the correction from it. On the
+    real clips the shipped network's frames fit the input view worse than not moving at all, but starting
+    from the static mesh there did not help (docs/refinement.md, "The start"), so ``raw`` is the default."""
+    start_margin: float = 0.0
+    """IoU by which the static start must beat the raw frames to be chosen (``start="auto"``)."""
     escalate_iou: float = 0.85
     """Escalation: when the refined frames' input-view silhouette IoU (at 256 px, mean over the refined
-    frames and views) stays below this, refine again from the raw frames with more reach (node
+    frames and views) stays below this, refine again from the same start with more reach (node
     corrections on keyframes ``escalate_keyframe_every`` apart, learning rates times ``escalate_lr_scale``)
     and keep that result only if its IoU is higher by at least ``escalate_margin``. More reach fixes a
     visible part that the default cannot reach (a large gain in fit) and overfits an ambiguous one (little
@@ -202,6 +214,10 @@ class RefineConfig:
             for path in filter(None, spec[len("lpips:"):].split(",")):
                 if not Path(path).is_file():
                     raise InputError(f"perceptual weights not found: {path}")
+        if self.start not in ("raw", "static", "auto"):
+            raise InputError(f"start must be 'raw', 'static' or 'auto', got {self.start!r}")
+        if not 0 <= self.start_margin <= 1:
+            raise InputError(f"start_margin must lie in [0, 1], got {self.start_margin}")
         if self.depth_reference not in ("raw", "start"):
             raise InputError(f"depth_reference must be 'raw' or 'start', got {self.depth_reference!r}")
         if self.optimizer not in ("adam", "vector_adam"):
@@ -209,7 +225,7 @@ class RefineConfig:
         if self.silhouette_kind not in ("mse", "iou"):
             raise InputError(f"silhouette_kind must be 'mse' or 'iou', got {self.silhouette_kind!r}")
         for name, value in asdict(self).items():
-            if name.startswith(("w_", "lr")) and not (math.isfinite(value) and value >= 0):
+            if (name.startswith(("w_", "lr")) or name == "arap_robust") and not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be finite and >= 0, got {value}")
 
     def extra_frames(self, num_frames: int) -> int:
@@ -258,6 +274,9 @@ class RefineResult:
     seconds: float = 0.0
     stages: list[dict] = field(default_factory=list)
     """With escalation: per refinement run, its settings, input-view IoU and whether it was kept."""
+    start: dict = field(default_factory=dict)
+    """Which start was used (``start``: raw or static) and, where it was judged (``start="auto"``), the
+    input-view IoU of each (``raw_iou``, ``static_iou``)."""
 
 
 def _resize(images: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -279,7 +298,7 @@ class Refiner:
         self.rest = np.asarray(rest, np.float32)
         self.faces = np.asarray(faces, np.int32)
         self.colors = np.asarray(colors, np.float32)
-        self.arap = ARAPLoss(self.rest, self.faces)
+        self.arap = ARAPLoss(self.rest, self.faces, robust=self.config.arap_robust)
         self.laplacian = uniform_laplacian(self.faces, len(self.rest))
         self.weights = graph_weights(self.rest, self.faces, self.config.nodes, self.config.node_neighbors,
                                      geodesic=self.config.geodesic)
@@ -340,7 +359,9 @@ class Refiner:
         if cfg.iters == 0 or len(trainable) == 0:
             return RefineResult(raw.copy(), stopped="nothing to refine" if cfg.iters else "iterations")
         targets = self.prepare(views, num_frames)
+        raw, start_info = self.choose_start(raw, views if targets else [], trainable)
         result = self._optimize(raw, targets, trainable, callback)
+        result.start = start_info
         if not (targets and cfg.escalate_iou > 0):
             return result
         iou = self.input_iou(result.vertices, views, trainable)
@@ -378,8 +399,25 @@ class Refiner:
                 second.restores += result.restores
                 result = second
         result.stages = stages
+        result.start = start_info
         result.seconds = time.perf_counter() - start
         return result
+
+    def choose_start(self, raw: np.ndarray, views: list[View], frames: np.ndarray) -> tuple[np.ndarray, dict]:
+        """The frames the refinement starts from (``RefineConfig.start``) and what decided it. ``views``: the
+        input views (empty: nothing to judge by, so ``auto`` keeps the raw frames)."""
+        cfg = self.config
+        static = np.broadcast_to(self.rest, raw.shape)
+        if cfg.start == "static" or (cfg.start == "auto" and views):
+            info: dict = {}
+            if cfg.start == "auto":
+                info = {"raw_iou": self.input_iou(raw, views, frames), "static_iou": self.input_iou(static, views, frames)}
+                if info["static_iou"] <= info["raw_iou"] + cfg.start_margin:
+                    return raw, {"start": "raw", **info}
+            start = raw.copy()
+            start[frames] = self.rest  # frames outside ``frames`` (frame 0 unless refined) stay as given
+            return start, {"start": "static", **info}
+        return raw, {"start": "raw"}
 
     def input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray) -> float:
         """Mean silhouette IoU (thresholds 0.5) of ``vertices`` [T, V, 3] against the views' masks over

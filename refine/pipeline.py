@@ -202,6 +202,10 @@ def _report_md(report: dict) -> str:
     if report.get("alignment", {}).get("applied"):
         a = report["alignment"]
         lines += ["", f"The mesh was aligned to frame 0 (IoU {a['iou_before']:.3f} -> {a['iou_after']:.3f})."]
+    begin = report["refinement"].get("start") or {}
+    if "static_iou" in begin:
+        lines += ["", f"Start: the {begin['start']} frames (input-view IoU of the network's frames "
+                  f"{begin['raw_iou']:.3f}, of the reference mesh left static {begin['static_iou']:.3f}; --start)."]
     stages = report["refinement"].get("stages") or []
     if len(stages) > 1:
         first, second = stages
@@ -402,6 +406,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
             refined = result.vertices
             refinement = {"stopped": result.stopped, "best_iter": result.best_iter, "restores": result.restores,
                           "seconds": result.seconds, "history_len": len(result.history), "stages": result.stages,
+                          "start": result.start,
                           "history": result.history}
         lap("refine")
 

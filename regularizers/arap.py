@@ -107,11 +107,20 @@ def rotation_from_covariance(cov: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def arap_energy(reference: torch.Tensor, deformed: torch.Tensor, graph: EdgeWeights,
-                rotations: torch.Tensor | None = None) -> torch.Tensor:
+                rotations: torch.Tensor | None = None, robust: float = 0.0) -> torch.Tensor:
     """Relative ARAP energy per frame. Shape: reference [V, 3] or [..., V, 3], deformed [..., V, 3] -> [...].
 
     ``rotations`` None: the "ARAP rotation" mode (Procrustes fit, held constant). Otherwise [..., V, 3, 3]
-    free rotations (gradients flow into them)."""
+    free rotations (gradients flow into them).
+
+    ``robust`` = c > 0: each vertex's cell (its one-ring edges) is judged on its own relative energy x_i
+    (the cell's share of the energy divided by its share of the reference's), which costs
+    c log(1 + x_i / c) instead of x_i, weighted by the cell's share of the reference. Small strains cost as
+    before (for x << c the two agree, and as c grows the energy tends to the plain one); a few cells
+    stretched far (a membrane of skin between an arm and the body, a joint) cost little more than
+    moderately stretched ones, so they no longer outweigh everything else. The Procrustes rotation of a
+    cell minimises its energy, hence also any increasing function of it: the "ARAP rotation" gradient stays
+    exact."""
     if rotations is None:
         with torch.no_grad():
             rotations = procrustes_rotations(reference, deformed.detach(), graph)
@@ -120,17 +129,28 @@ def arap_energy(reference: torch.Tensor, deformed: torch.Tensor, graph: EdgeWeig
     r_i = rotations[..., graph.edges[:, 0], :, :]
     residual = e_def - (r_i @ e_ref[..., :, None])[..., 0]
     w = graph.weights.to(deformed)
-    energy = (w * (residual ** 2).sum(-1)).sum(-1)
-    scale = (w * (e_ref ** 2).sum(-1)).sum(-1).clamp_min(1e-20)
-    return energy / scale
+    energy = w * (residual ** 2).sum(-1)  # [..., E]
+    scale = w * (e_ref ** 2).sum(-1)  # [E] or [..., E]
+    if robust <= 0:
+        return energy.sum(-1) / scale.sum(-1).clamp_min(1e-20)
+    first = graph.edges[:, 0]
+
+    def cells(x: torch.Tensor) -> torch.Tensor:  # per-edge [..., E] -> per-vertex sums [..., V]
+        return x.new_zeros(*x.shape[:-1], graph.num_vertices).index_add(x.dim() - 1, first, x)
+
+    cell_scale = cells(scale)
+    relative = cells(energy) / cell_scale.clamp_min(1e-20)
+    return (cell_scale * robust * torch.log1p(relative / robust)).sum(-1) / cell_scale.sum(-1).clamp_min(1e-20)
 
 
 class ARAPLoss(torch.nn.Module):
     """ARAP against a fixed reference pose (``against="rest"``) or between consecutive frames
     (``against="previous"``: frame t against frame t-1 of the same input). Returns the mean over frames."""
 
-    def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, weighting: str = "cotangent"):
+    def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, weighting: str = "cotangent", robust: float = 0.0):
         super().__init__()
+        self.robust = float(robust)
+        """Scale of the robust (per-cell Cauchy) energy, 0: the plain energy (:func:`arap_energy`)."""
         self.graph = (cotangent_weights(rest_vertices, faces) if weighting == "cotangent"
                       else uniform_weights(faces, len(rest_vertices)))
         self.register_buffer("rest", torch.as_tensor(np.asarray(rest_vertices, np.float32)))
@@ -139,11 +159,11 @@ class ARAPLoss(torch.nn.Module):
         """``pairs`` (with ``against="previous"``): indices t of the frames whose frame t + 1 follows in
         ``deformed`` (for batches with gaps); default: every consecutive pair."""
         if against == "rest":
-            return arap_energy(self.rest, deformed, self.graph).mean()
+            return arap_energy(self.rest, deformed, self.graph, robust=self.robust).mean()
         if against == "previous":
             if pairs is None:
                 pairs = torch.arange(deformed.shape[0] - 1)
             if len(pairs) == 0:
                 return deformed.sum() * 0
-            return arap_energy(deformed[pairs].detach(), deformed[pairs + 1], self.graph).mean()
+            return arap_energy(deformed[pairs].detach(), deformed[pairs + 1], self.graph, robust=self.robust).mean()
         raise ValueError(f"against must be 'rest' or 'previous', got {against!r}")

@@ -1,5 +1,7 @@
 """refine/: the deformation graph, the optimiser (recovery, guard, retargeting) and the alignment step."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -184,6 +186,42 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
     assert second["trial"]["steps"] == 12 and not second["stopped_at_trial"] and not second["kept"]
     with pytest.raises(InputError, match="escalate_trial"):
         RefineConfig(escalate_trial=1.5)
+
+
+def test_auto_start_is_the_static_mesh_where_it_fits_the_input_view_better_than_the_raw_frames():
+    """Raw frames far off the silhouettes (a domain gap) and an object that hardly moves: ``auto`` starts
+    from the reference mesh, records both IoUs, and keeps frame 0; raw frames on the silhouettes are kept;
+    without views ``auto`` cannot judge and keeps them; ``static`` always starts from the reference."""
+    v, f, c = _sphere(2)
+    gt = np.stack([v, v + [0.02, 0.0, 0.0], v + [0.03, 0.0, 0.0]]).astype(np.float32)
+    cam = default_camera(48, 48)
+    from render.renderer import RenderConfig, Renderer
+
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
+    view = View(cam, rgb[:, 0], alpha[:, 0])
+    bad = gt + np.array([0.0, 0.6, 0.0], np.float32) * (np.arange(3) > 0)[:, None, None]
+    refiner = Refiner(v, f, c, RefineConfig(iters=6, size=48, frames_per_iter=1, nodes=8, w_perceptual=0.0,
+                                            escalate_iou=0.0, start="auto"))
+    frames = np.arange(1, 3)
+    start, judged = refiner.choose_start(bad, [view], frames)
+    assert judged["start"] == "static" and judged["static_iou"] > 0.7 > 0.3 > judged["raw_iou"], judged
+    assert np.array_equal(start[0], bad[0]) and np.array_equal(start[1:], np.stack([v, v]))
+    kept, info = refiner.choose_start(gt, [view], frames)
+    assert info["start"] == "raw" and kept is gt and info["raw_iou"] > info["static_iou"]
+    assert refiner.choose_start(bad, [], frames)[1] == {"start": "raw"}
+    refiner.config.start = "static"
+    assert refiner.choose_start(gt, [], frames)[1] == {"start": "static"}
+    refiner.config.start = "auto"
+    # the refinement itself: from the static start, its result fits the view better than the raw frames
+    result = refiner.refine(bad, [view])
+    assert np.array_equal(result.vertices[0], bad[0])
+    assert result.start == judged and refiner.input_iou(result.vertices, [view], frames) > judged["raw_iou"] + 0.4
+    raw_start = Refiner(v, f, c, replace(refiner.config, start="raw")).refine(bad, [view])
+    assert raw_start.start == {"start": "raw"} and RefineConfig().start == "raw"  # the default
+    with pytest.raises(InputError, match="start must be"):
+        RefineConfig(start="rest")
+    with pytest.raises(InputError, match="start_margin"):
+        RefineConfig(start_margin=2.0)
 
 
 def test_refine_retarget_mode_makes_raw_rigid_without_rendering():

@@ -85,13 +85,17 @@ def test_refine_end_to_end_with_every_export(tiny, tmp_path):
 def test_escalation_is_reported(tiny, tmp_path):
     out = tmp_path / "out"
     rc = _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
-               "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--escalate-iou", "1.0"])
+               "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--escalate-iou", "1.0",
+               "--start", "auto"])
     assert rc == 0
     report = json.loads((out / "report.json").read_text())
     stages = report["refinement"]["stages"]
     assert len(stages) == 2 and stages[1]["keyframe_every"] == 4 and stages[0]["kept"] != stages[1]["kept"]
     assert len(report["refinement"]["history"]) == (4 if stages[1]["kept"] else 2)
     assert "Escalation: the input-view IoU" in (out / "report.md").read_text()
+    start = report["refinement"]["start"]  # RefineConfig.start = auto: judged on the input view, reported
+    assert start["start"] in ("raw", "static") and 0 <= start["raw_iou"] <= 1 and 0 <= start["static_iou"] <= 1
+    assert f"Start: the {start['start']} frames" in (out / "report.md").read_text()
 
 
 def test_fast_mode_and_reproducibility(tiny, tmp_path):

@@ -111,6 +111,60 @@ def test_arap_rotation_mode_gradient_matches_finite_differences():
         assert float(q.grad[idx]) == pytest.approx(fd, rel=1e-4, abs=1e-9)
 
 
+def _naive_robust_arap(rest, q, g, c):
+    """Per vertex, loops: the cell's Procrustes rotation, its energy and reference scale, c log(1 + x / c)."""
+    from regularizers.arap import rotation_from_covariance
+
+    edges, w = g.edges.numpy(), g.weights.numpy()
+    total = norm = 0.0
+    for i in range(g.num_vertices):
+        ring = np.flatnonzero(edges[:, 0] == i)
+        a = rest[i] - rest[edges[ring, 1]]
+        b = q[i] - q[edges[ring, 1]]
+        cov = (w[ring, None, None] * a[:, :, None] * b[:, None, :]).sum(0)
+        r = rotation_from_covariance(torch.as_tensor(cov), 1e-12).numpy()
+        energy = (w[ring] * ((b - a @ r.T) ** 2).sum(1)).sum()
+        scale = (w[ring] * (a ** 2).sum(1)).sum()
+        total += scale * c * np.log1p(energy / scale / c)
+        norm += scale
+    return total / norm
+
+
+def test_robust_arap_matches_naive_cells_tends_to_plain_and_caps_a_torn_cell():
+    """The robust energy against a per-vertex loop; for a large scale it is the plain energy; a single cell
+    stretched far costs the robust energy little, the plain one a lot; its ARAP-rotation gradient matches
+    central differences (the cell rotation minimises any increasing function of the cell's energy)."""
+    v, f = _sphere(1)
+    g = cotangent_weights(v, f)
+    g.weights = g.weights.double()
+    rest = torch.as_tensor(v)
+    rng = np.random.default_rng(5)
+    q = v + rng.normal(0, 0.04, v.shape)
+    robust = float(arap_energy(rest, torch.as_tensor(q), g, robust=0.05))
+    assert robust == pytest.approx(_naive_robust_arap(v, q, g, 0.05), rel=1e-6)
+    assert float(arap_energy(rest, torch.as_tensor(q), g, robust=1e6)) == pytest.approx(
+        float(arap_energy(rest, torch.as_tensor(q), g)), rel=1e-4)
+    torn = v.copy()
+    torn[3] += 2.0 * (v[3] - v.mean(0))  # one vertex pulled far out: its cell and its neighbours' tear
+    plain_torn = float(arap_energy(rest, torch.as_tensor(torn), g))
+    robust_torn = float(arap_energy(rest, torch.as_tensor(torn), g, robust=0.05))
+    assert plain_torn > 0.1 and robust_torn < 0.2 * plain_torn
+    batch = torch.as_tensor(np.stack([q, torn]))
+    assert torch.allclose(arap_energy(rest, batch, g, robust=0.05),
+                          torch.stack([arap_energy(rest, b, g, robust=0.05) for b in batch]))
+    x = torch.as_tensor(q).requires_grad_(True)
+    arap_energy(rest, x, g, robust=0.05).backward()
+    eps = 1e-6
+    for idx in [(0, 0), (5, 1), (17, 2)]:
+        plus, minus = torch.as_tensor(q).clone(), torch.as_tensor(q).clone()
+        plus[idx] += eps
+        minus[idx] -= eps
+        fd = (float(arap_energy(rest, plus, g, robust=0.05)) - float(arap_energy(rest, minus, g, robust=0.05))) / (2 * eps)
+        assert float(x.grad[idx]) == pytest.approx(fd, rel=1e-4, abs=1e-9)
+    loss = ARAPLoss(v.astype(np.float32), f, robust=0.05)
+    assert float(loss(torch.as_tensor(torn, dtype=torch.float32)[None])) == pytest.approx(robust_torn, rel=1e-4)
+
+
 def test_arap_free_rotations_gradcheck():
     v, f = _sphere(0)
     g = uniform_weights(f, len(v))
