@@ -130,7 +130,8 @@ def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np
         refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, RefineConfig(**(overrides or {})))
         size = case.video.shape[1]
         result = refiner.refine(raw, [View(default_camera(size, size), case.video, case.masks)])
-        method.last_info = {k: v for k, v in (("stages", result.stages), ("start", result.start)) if v} or None
+        judged = result.start if result.start != {"start": "raw"} else None  # only a judged or static start
+        method.last_info = {k: v for k, v in (("stages", result.stages), ("start", judged)) if v} or None
         return result.vertices
 
     method.overrides = dict(overrides or {})

@@ -98,7 +98,8 @@ class RefineConfig:
     """Weight of ARAP against the rest pose (cotangent weights, Procrustes rotations)."""
     arap_robust: float = 0.0
     """Robust ARAP (``regularizers.arap.arap_energy``): each vertex's one-ring costs c log(1 + x / c) of its
-    relative energy x instead of x, with c this value; 0: the plain energy."""
+    relative energy x instead of x, with c this value (against the rest pose and, with ``w_arap_temporal``,
+    between frames); 0: the plain energy."""
     w_arap_temporal: float = 0.0
     """Weight of ARAP between consecutive frames."""
     w_velocity: float = 0.0
@@ -108,7 +109,7 @@ class RefineConfig:
     w_laplacian: float = 1.0
     """Weight of the Laplacian smoothness of the correction (refined - raw)."""
     w_prior: float = 0.0
-    """Weight of the squared distance to the feed-forward (raw) frames."""
+    """Weight of the squared distance to the feed-forward (raw) frames (to the static mesh with ``start=static``)."""
     w_chamfer: float = 0.0
     """Weight of the two-sided 2D chamfer between the projected vertices and the input silhouette (a
     long-range silhouette term: a target region far from every part still pulls the nearest vertices)."""
@@ -117,7 +118,8 @@ class RefineConfig:
     (with several views, the smallest over the views: a heuristic), measured from ``depth_reference``.
     Applies to the rendered frames."""
     depth_reference: str = "raw"
-    """What the depth term measures the correction from: ``raw`` (the network's frames) or ``start`` (the
+    """What the depth term measures the correction from: ``raw`` (the network's frames; the static mesh with
+    ``start=static``) or ``start`` (the
     optimisation's starting point, with ``anchor=rest`` the node-wise rigid fits: only the optimiser's own
     movement along the rays is penalised, not the rigid fit's)."""
     regularized_frames: int = -1
@@ -125,10 +127,11 @@ class RefineConfig:
     coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch; -1, auto:
     16 on clips longer than 64 frames, else 0; measured in docs/refinement.md)."""
     start: str = "raw"
-    """What the refinement starts from: ``raw`` (the network's frames), ``static`` (the reference mesh in
-    every frame) or ``auto``: the static start where, on the input views, it fits the silhouettes better
+    """What the refinement starts from: ``raw`` (the network's frames), ``static`` (the reference mesh, frame 0
+    of the raw frames, in every frame) or ``auto``: the static start where, on the input views, it fits the silhouettes better
     than the raw frames by more than ``start_margin`` (mean IoU at 256 px over the refined frames), else the
-    raw frames. Whatever the start, the Laplacian and prior terms measure the correction from it. On the
+    raw frames. Whatever the start, the Laplacian, prior and depth terms measure the correction from it
+    (and the divergence guard's last resort gives it back). On the
     real clips the shipped network's frames fit the input view worse than not moving at all, but starting
     from the static mesh there did not help (docs/refinement.md, "The start"), so ``raw`` is the default."""
     start_margin: float = 0.0
@@ -363,6 +366,7 @@ class Refiner:
         result = self._optimize(raw, targets, trainable, callback)
         result.start = start_info
         if not (targets and cfg.escalate_iou > 0):
+            result.seconds = time.perf_counter() - start  # with the start's judgement
             return result
         iou = self.input_iou(result.vertices, views, trainable)
         stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
@@ -407,7 +411,7 @@ class Refiner:
         """The frames the refinement starts from (``RefineConfig.start``) and what decided it. ``views``: the
         input views (empty: nothing to judge by, so ``auto`` keeps the raw frames)."""
         cfg = self.config
-        static = np.broadcast_to(self.rest, raw.shape)
+        static = np.broadcast_to(raw[0], raw.shape)  # frame 0 is the reference, as given (after any alignment)
         if cfg.start == "static" or (cfg.start == "auto" and views):
             info: dict = {}
             if cfg.start == "auto":
@@ -415,7 +419,7 @@ class Refiner:
                 if info["static_iou"] <= info["raw_iou"] + cfg.start_margin:
                     return raw, {"start": "raw", **info}
             start = raw.copy()
-            start[frames] = self.rest  # frames outside ``frames`` (frame 0 unless refined) stay as given
+            start[frames] = raw[0]  # frames outside ``frames`` (frame 0 unless refined) stay as given
             return start, {"start": "static", **info}
         return raw, {"start": "raw"}
 

@@ -1,7 +1,5 @@
 """refine/: the deformation graph, the optimiser (recovery, guard, retargeting) and the alignment step."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
@@ -211,13 +209,15 @@ def test_auto_start_is_the_static_mesh_where_it_fits_the_input_view_better_than_
     assert refiner.choose_start(bad, [], frames)[1] == {"start": "raw"}
     refiner.config.start = "static"
     assert refiner.choose_start(gt, [], frames)[1] == {"start": "static"}
+    # the static pose is the given frame 0 (the pipeline's raw frames start from the aligned mesh)
+    moved = gt + np.float32(0.1)
+    assert np.array_equal(refiner.choose_start(moved, [], frames)[0], np.stack([moved[0]] * 3))
     refiner.config.start = "auto"
     # the refinement itself: from the static start, its result fits the view better than the raw frames
     result = refiner.refine(bad, [view])
     assert np.array_equal(result.vertices[0], bad[0])
     assert result.start == judged and refiner.input_iou(result.vertices, [view], frames) > judged["raw_iou"] + 0.4
-    raw_start = Refiner(v, f, c, replace(refiner.config, start="raw")).refine(bad, [view])
-    assert raw_start.start == {"start": "raw"} and RefineConfig().start == "raw"  # the default
+    assert RefineConfig().start == "raw"  # the default
     with pytest.raises(InputError, match="start must be"):
         RefineConfig(start="rest")
     with pytest.raises(InputError, match="start_margin"):

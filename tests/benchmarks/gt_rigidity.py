@@ -1,5 +1,6 @@
 """How rigid is the ground truth of each benchmark case? Its ARAP energy against the rest pose (the
-refinement's regulariser: cotangent weights, plain and robust) and its mean edge-length distortion.
+refinement's regulariser: cotangent weights, plain and robust; frames 1..T-1) and its mean edge-length
+distortion (over all frames, frame 0 included, like the benchmark's edge metric).
 
     python tests/benchmarks/gt_rigidity.py [--cases NAME,...] [--json OUT]
 
