@@ -364,9 +364,8 @@ class Refiner:
         targets = self.prepare(views, num_frames)
         raw, start_info = self.choose_start(raw, views if targets else [], trainable)
         result = self._optimize(raw, targets, trainable, callback)
-        result.start = start_info
         if not (targets and cfg.escalate_iou > 0):
-            result.seconds = time.perf_counter() - start  # with the start's judgement
+            result.start, result.seconds = start_info, time.perf_counter() - start  # with the start's judgement
             return result
         iou = self.input_iou(result.vertices, views, trainable)
         stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
@@ -411,10 +410,10 @@ class Refiner:
         """The frames the refinement starts from (``RefineConfig.start``) and what decided it. ``views``: the
         input views (empty: nothing to judge by, so ``auto`` keeps the raw frames)."""
         cfg = self.config
-        static = np.broadcast_to(raw[0], raw.shape)  # frame 0 is the reference, as given (after any alignment)
         if cfg.start == "static" or (cfg.start == "auto" and views):
             info: dict = {}
             if cfg.start == "auto":
+                static = np.broadcast_to(raw[0], raw.shape)  # frame 0 is the reference, as given (after any alignment)
                 info = {"raw_iou": self.input_iou(raw, views, frames), "static_iou": self.input_iou(static, views, frames)}
                 if info["static_iou"] <= info["raw_iou"] + cfg.start_margin:
                     return raw, {"start": "raw", **info}
