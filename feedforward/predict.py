@@ -54,13 +54,21 @@ class MotionPredictor:
                            camera: Camera | None = None, track=None) -> np.ndarray:
         """Shape: frames [T, H, W, 3] in [0, 1]; vertices [V, 3] in the normalised cube -> [T, V, 3].
 
-        ``track(iterable, total, description)`` (optional) wraps the loop over windows for a progress bar."""
+        ``track(iterable, total, description)`` (optional) wraps the loop over windows for a progress bar.
+
+        A mesh whose file splits vertices at seams is welded first (:func:`render.io.mesh.weld`): the network
+        sees the surface's smooth normals, as in training, and duplicates get one position."""
+        from render.io.mesh import vertex_normals, weld
+
+        welded = weld(vertices, faces)
+        if not welded.identity:
+            pred = self.predict_normalized(frames, np.asarray(vertices)[welded.first], welded.faces,
+                                           welded.reduce(np.asarray(colors, np.float32)), camera, track)
+            return welded.expand(pred)
         c = self.model.config
         camera = camera or default_camera(c.image_size, c.image_size)
         rng = np.random.default_rng(self.seed)
         face_ids, bary = sample_surface(vertices, faces, c.points, rng)
-        from render.io.mesh import vertex_normals
-
         vn = vertex_normals(vertices, faces)
         pts = interpolate(vertices[None], faces, face_ids, bary)[0]
         pn = interpolate(vn[None], faces, face_ids, bary)[0]

@@ -14,6 +14,10 @@ with Adam (or VectorAdam), a cosine learning-rate schedule, a curriculum that un
 guard (a non-finite loss, or a smoothed loss that keeps rising, restores the best iterate and halves the
 learning rate) and early stopping. In ``retarget`` mode (the mesh is not the object in the video) the
 image terms are off and the stage only makes the raw motion rigid and smooth.
+
+A mesh whose file splits vertices at seams (flat shading, UV seams) is refined as one surface: the graph,
+ARAP and the Laplacian use the welded mesh (:func:`render.io.mesh.weld`), the renderer draws the file's
+faces and colours, and the duplicates of a point get one position in every frame.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from regularizers.losses import (acceleration, laplacian_smoothness, mask_distan
 from regularizers.perceptual import perceptual_from_spec
 from render.camera import Camera
 from render.errors import InputError
+from render.io.mesh import weld
 
 from .graph import DeformationGraph, graph_weights
 from .vector_adam import VectorAdam
@@ -301,9 +306,14 @@ class Refiner:
         self.rest = np.asarray(rest, np.float32)
         self.faces = np.asarray(faces, np.int32)
         self.colors = np.asarray(colors, np.float32)
-        self.arap = ARAPLoss(self.rest, self.faces, robust=self.config.arap_robust)
-        self.laplacian = uniform_laplacian(self.faces, len(self.rest))
-        self.weights = graph_weights(self.rest, self.faces, self.config.nodes, self.config.node_neighbors,
+        # neighbours come from the welded surface (seams split vertices in most files); the renderer draws the
+        # file's own faces and colours, and results are expanded back to the file's vertices
+        self.weld = weld(self.rest, self.faces)
+        self._rest = self.rest[self.weld.first]
+        self._index = None if self.weld.identity else torch.as_tensor(self.weld.index)
+        self.arap = ARAPLoss(self._rest, self.weld.faces, robust=self.config.arap_robust)
+        self.laplacian = uniform_laplacian(self.weld.faces, len(self._rest))
+        self.weights = graph_weights(self._rest, self.weld.faces, self.config.nodes, self.config.node_neighbors,
                                      geodesic=self.config.geodesic)
         self._renderer = None
         self._perceptual = None
@@ -349,25 +359,32 @@ class Refiner:
         return targets
 
     def refine(self, raw: np.ndarray, views: list[View], callback: Callable[[int, dict], None] | None = None) -> RefineResult:
-        """Shape: raw [T, V, 3] (normalised space) -> :class:`RefineResult`."""
-        cfg = self.config
+        """Shape: raw [T, V, 3] (normalised space) -> :class:`RefineResult`. Vertices that share a position
+        in the rest mesh (seams) share one position in every frame of the result (their raw mean before)."""
         raw = np.asarray(raw, np.float32)
         if raw.ndim != 3 or raw.shape[1:] != self.rest.shape:
             raise InputError(f"raw frames must have shape [T, {len(self.rest)}, 3], got {raw.shape}")
         if not np.isfinite(raw).all():
             raise InputError("raw frames contain NaN or infinite values")
+        result = self._refine(self.weld.reduce(raw), views, callback)
+        result.vertices = self.weld.expand(result.vertices)
+        return result
+
+    def _refine(self, raw: np.ndarray, views: list[View], callback: Callable[[int, dict], None] | None) -> RefineResult:
+        """The refinement on the welded vertices. Shape: raw [T, W, 3] -> result with [T, W, 3]."""
+        cfg = self.config
         start = time.perf_counter()
         num_frames = len(raw)
         trainable = np.arange(num_frames) if cfg.refine_frame0 else np.arange(1, num_frames)
         if cfg.iters == 0 or len(trainable) == 0:
             return RefineResult(raw.copy(), stopped="nothing to refine" if cfg.iters else "iterations")
         targets = self.prepare(views, num_frames)
-        raw, start_info = self.choose_start(raw, views if targets else [], trainable)
+        raw, start_info = self._choose_start(raw, views if targets else [], trainable)
         result = self._optimize(raw, targets, trainable, callback)
         if not (targets and cfg.escalate_iou > 0):
             result.start, result.seconds = start_info, time.perf_counter() - start  # with the start's judgement
             return result
-        iou = self.input_iou(result.vertices, views, trainable)
+        iou = self._input_iou(result.vertices, views, trainable)
         stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
                    "kept": True}]
         if iou < cfg.escalate_iou:
@@ -381,7 +398,7 @@ class Refiner:
             trial = {}
 
             def check(steps: int, frames: np.ndarray) -> bool:
-                trial.update(steps=steps, input_iou=self.input_iou(frames, views, trainable))
+                trial.update(steps=steps, input_iou=self._input_iou(frames, views, trainable))
                 return trial["input_iou"] < iou - cfg.escalate_trial_slack  # far below the first run: stop
 
             probe = ({max(1, round(cfg.escalate_trial * wider.iters))}, check) if cfg.escalate_trial > 0 else None
@@ -391,7 +408,7 @@ class Refiner:
             finally:
                 self.config = cfg
             stopped_early = second.stopped == "trial"
-            iou2 = trial["input_iou"] if stopped_early else self.input_iou(second.vertices, views, trainable)
+            iou2 = trial["input_iou"] if stopped_early else self._input_iou(second.vertices, views, trainable)
             keep = not stopped_early and iou2 >= iou + cfg.escalate_margin
             stages.append({"keyframe_every": wider.keyframe_every, "lr_scale": cfg.escalate_lr_scale,
                            "w_depth": wider.w_depth, "input_iou": iou2, "kept": keep,
@@ -408,19 +425,28 @@ class Refiner:
 
     def choose_start(self, raw: np.ndarray, views: list[View], frames: np.ndarray) -> tuple[np.ndarray, dict]:
         """The frames the refinement starts from (``RefineConfig.start``) and what decided it. ``views``: the
-        input views (empty: nothing to judge by, so ``auto`` keeps the raw frames)."""
+        input views (empty: nothing to judge by, so ``auto`` keeps the raw frames). Shape: raw [T, V, 3]."""
+        start, info = self._choose_start(self.weld.reduce(np.asarray(raw, np.float32)), views, frames)
+        return self.weld.expand(start), info
+
+    def _choose_start(self, raw: np.ndarray, views: list[View], frames: np.ndarray) -> tuple[np.ndarray, dict]:
+        """:meth:`choose_start` on the welded vertices."""
         cfg = self.config
         if cfg.start == "static" or (cfg.start == "auto" and views):
             info: dict = {}
             if cfg.start == "auto":
                 static = np.broadcast_to(raw[0], raw.shape)  # frame 0 is the reference, as given (after any alignment)
-                info = {"raw_iou": self.input_iou(raw, views, frames), "static_iou": self.input_iou(static, views, frames)}
+                info = {"raw_iou": self._input_iou(raw, views, frames), "static_iou": self._input_iou(static, views, frames)}
                 if info["static_iou"] <= info["raw_iou"] + cfg.start_margin:
                     return raw, {"start": "raw", **info}
             start = raw.copy()
             start[frames] = raw[0]  # frames outside ``frames`` (frame 0 unless refined) stay as given
             return start, {"start": "static", **info}
         return raw, {"start": "raw"}
+
+    def _input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray) -> float:
+        """:meth:`input_iou` of welded frames [T, W, 3]."""
+        return self.input_iou(self.weld.expand(vertices), views, frames)
 
     def input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray) -> float:
         """Mean silhouette IoU (thresholds 0.5) of ``vertices`` [T, V, 3] against the views' masks over
@@ -447,7 +473,7 @@ class Refiner:
         num_frames = len(raw)
         torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)
-        model = DeformationGraph(self.weights, num_frames, len(self.rest), cfg.residuals, cfg.anchor, self.rest, raw,
+        model = DeformationGraph(self.weights, num_frames, len(self._rest), cfg.residuals, cfg.anchor, self._rest, raw,
                                  cfg.keyframe_every)
         raw_t = torch.as_tensor(raw)
         depth_ref = raw_t
@@ -574,7 +600,7 @@ class Refiner:
             sil, perc, pix, ssim, chamfer = [], [], [], [], []
             bt = torch.as_tensor(batch)
             for camera, rgb_target, mask_target, distance in targets:
-                out = self.renderer.render(current, [camera])
+                out = self.renderer.render(current if self._index is None else current[:, self._index], [camera])
                 rgb, alpha = out.rgb[:, 0], out.alpha[:, 0]
                 sil.append(multiscale_silhouette_loss(alpha, mask_target[bt], self._sigmas, cfg.silhouette_kind))
                 if w["perceptual"] > 0:

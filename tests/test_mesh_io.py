@@ -9,7 +9,7 @@ import trimesh
 
 from render.errors import MeshError
 from render.io.gltf import GltfAsset
-from render.io.mesh import Mesh, Normalization, load_mesh, vertex_normals
+from render.io.mesh import Mesh, Normalization, load_mesh, vertex_normals, weld
 
 
 def _tetra():
@@ -165,6 +165,39 @@ def test_real_assets_load_with_exact_counts(assets):
     diff = np.abs(fox.colors - theirs).max(axis=1)  # bilinear (ours) against nearest (trimesh) lookups
     assert np.median(diff) < 0.01 and np.mean(diff < 0.05) > 0.8
     assert fox.colors.std() > 0.05  # textured, not flat
+
+
+def _soup(mesh):
+    """Every face with its own three vertices (how flat-shaded or UV-seamed files store a mesh)."""
+    v = np.asarray(mesh.vertices, np.float32)[mesh.faces].reshape(-1, 3)
+    return v, np.arange(len(v), dtype=np.int32).reshape(-1, 3)
+
+
+def test_weld_merges_seam_duplicates_and_keeps_the_file_order():
+    box = trimesh.creation.box()
+    v, f = _soup(box)
+    w = weld(v, f)
+    assert not w.identity and len(w.first) == 8 and len(w.faces) == 12
+    np.testing.assert_array_equal(v[w.first][w.index], v)  # each vertex maps to its own position
+    assert (w.first[w.index] <= np.arange(len(v))).all()  # the representative is the first duplicate
+    welded = trimesh.Trimesh(v[w.first], w.faces, process=False)
+    assert welded.is_watertight and len(trimesh.graph.connected_components(welded.edges)) == 1
+    x = np.random.default_rng(0).random((2, 4, len(v), 3)).astype(np.float32)
+    r = w.reduce(x)
+    assert r.shape == (2, 4, 8, 3) and r.dtype == np.float32
+    for j in range(8):
+        np.testing.assert_allclose(r[..., j, :], x[..., w.index == j, :].mean(-2), atol=1e-6)
+    np.testing.assert_array_equal(w.expand(r)[..., w.first, :], r)
+    # a mesh without duplicates is untouched, and nearby but distinct vertices are not merged
+    clean = weld(box.vertices, box.faces)
+    y = x[0, 0, :8]
+    assert clean.identity and (clean.faces == box.faces).all() and clean.reduce(y) is y and clean.expand(y) is y
+    near = np.asarray(box.vertices, np.float64).copy()
+    near[0] += 1e-4
+    assert weld(np.concatenate([near, box.vertices[:1]]), box.faces).identity
+    # faces that collapse when welded are dropped from the welded topology
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0]], np.float32)
+    assert len(weld(tri, np.array([[0, 1, 2], [0, 1, 3]])).faces) == 1
 
 
 def test_normals_and_normalisation():

@@ -147,6 +147,33 @@ def test_windows_are_stitched_in_order():
     np.testing.assert_array_equal(a[0], v)  # frame 0 is the reference mesh
 
 
+class _NormalPush(_FrameLocal):
+    """A stand-in network that pushes every vertex along its normal (by the frame's brightness)."""
+
+    def forward(self, video, points, pn, pc, vertices, normals, colors, uv):
+        lift = video.mean(dim=(2, 3, 4))  # [B, T]
+        return vertices[:, None] + lift[:, :, None, None] * normals[:, None]
+
+
+def test_a_mesh_split_at_seams_is_predicted_as_one_surface():
+    """Every face with its own vertices (flat shading, UV seams): the predictor welds the mesh, so the network
+    sees smooth normals and the duplicates of a point get one position (no cracks), exactly the welded
+    mesh's prediction."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(1, radius=0.4)
+    v, f = np.asarray(s.vertices, np.float32), np.asarray(s.faces, np.int32)
+    soup_v = v[f].reshape(-1, 3)
+    soup_f = np.arange(len(soup_v), dtype=np.int32).reshape(-1, 3)
+    frames = np.random.default_rng(0).random((5, 32, 32, 3)).astype(np.float32)
+    predictor = MotionPredictor(_NormalPush(TINY))
+    soup = predictor.predict_normalized(frames, soup_v, soup_f, np.ones_like(soup_v))
+    whole = predictor.predict_normalized(frames, v, f, np.ones_like(v))
+    np.testing.assert_allclose(soup, whole[:, f.reshape(-1)], atol=1e-6)
+    np.testing.assert_array_equal(soup[0], soup_v)
+    assert np.abs(soup[1] - soup_v).max() > 0.1  # the stand-in did move the vertices
+
+
 @pytest.mark.parametrize("config", [PLAIN, GLOBAL], ids=["offsets", "global-motion"])
 def test_checkpoint_round_trip(tmp_path, config):
     model = MotionNetwork(config)

@@ -135,6 +135,35 @@ def test_refine_recovers_translated_frames(options):
     assert terms <= result.history[0].keys()  # the optional terms are really evaluated
 
 
+def test_a_mesh_split_at_seams_is_refined_as_one_surface():
+    """A file that stores every face with its own vertices (flat shading, UV seams: Fox.glb is 576 separate
+    triangles) is welded for the graph, ARAP and the Laplacian: the graph gets the connected surface's
+    nodes, not one per triangle, the motion is recovered as on the welded sphere, and the duplicates of a
+    point move together in every frame (no cracks). Raw frames whose duplicates disagree are averaged."""
+    v, f, c = _sphere(2)
+    soup_v, soup_c = v[f].reshape(-1, 3), c[f].reshape(-1, 3)
+    soup_f = np.arange(len(soup_v), dtype=np.int32).reshape(-1, 3)
+    gt = np.stack([v, v + [0.06, 0.0, 0.0], v + [0.0, -0.06, 0.0]]).astype(np.float32)
+    cam = default_camera(48, 48)
+    from render.renderer import RenderConfig, Renderer
+
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
+    cfg = RefineConfig(iters=40, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, w_perceptual=0.0,
+                       w_acceleration=0.0)
+    refiner = Refiner(soup_v, soup_f, soup_c, cfg)
+    assert len(refiner.weights.nodes) == len(Refiner(v, f, c, cfg).weights.nodes) <= 16  # not one per triangle
+    raw = np.repeat(soup_v[None], 3, axis=0)
+    raw[1:, ::3] += 0.003  # one duplicate of each point disagrees a little: averaged away
+    result = refiner.refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])])
+    welded = result.vertices[:, refiner.weld.first][:, refiner.weld.index]
+    np.testing.assert_array_equal(result.vertices, welded)  # every duplicate sits on its point
+    np.testing.assert_array_equal(result.vertices[0], soup_v)  # frame 0 stays the reference
+    gt_soup = gt[:, f.reshape(-1)]
+    before = np.linalg.norm(soup_v - gt_soup, axis=-1)[1:].mean()
+    after = np.linalg.norm(result.vertices - gt_soup, axis=-1)[1:].mean()
+    assert after < 0.4 * before, (before, after)
+
+
 def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor():
     """A far move that the small default rates cannot reach in a few steps: the input-view IoU stays below
     the threshold, the escalated run (keyframes, rates x 8) fits better and is kept; above the threshold,

@@ -151,6 +151,69 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (normals / np.where(length > 0, length, 1.0)).astype(np.float32)
 
 
+WELD_TOLERANCE = 1e-7
+"""Vertices closer than this fraction of the bounding-box diagonal are one point of the surface."""
+
+
+@dataclass(frozen=True)
+class Weld:
+    """The surface's own topology when a file splits vertices at seams.
+
+    glTF and most exporters duplicate a vertex wherever its normal, UV or colour changes (flat shading,
+    texture seams). Fox.glb, for example, is 576 separate triangles, 1,728 vertices on 290 points. Code
+    that needs neighbours works on the welded mesh: the deformation graph, ARAP, the Laplacian, and the
+    network's normals and surface. Everything given back is expanded to the file's vertices, so duplicates
+    move together and seams do not tear.
+
+    Shape: index [V] (file vertex -> welded vertex); first [W] (welded vertex -> its first file vertex);
+    faces [F', 3] over welded vertices (faces that collapse to an edge or a point are dropped).
+    """
+
+    index: np.ndarray
+    first: np.ndarray
+    faces: np.ndarray
+
+    @property
+    def identity(self) -> bool:
+        """True when no two vertices share a position (nothing to weld)."""
+        return len(self.first) == len(self.index)
+
+    def reduce(self, values: np.ndarray) -> np.ndarray:
+        """Mean over each welded vertex's duplicates. Shape: [..., V, C] -> [..., W, C]."""
+        values = np.asarray(values)
+        if self.identity:
+            return values
+        flat = values.reshape((-1,) + values.shape[-2:])
+        out = np.zeros((len(flat), len(self.first), flat.shape[-1]), np.float64)
+        np.add.at(out, (slice(None), self.index), flat)
+        out /= np.bincount(self.index, minlength=len(self.first))[None, :, None]
+        return out.reshape(values.shape[:-2] + out.shape[-2:]).astype(values.dtype)
+
+    def expand(self, values: np.ndarray) -> np.ndarray:
+        """Welded values back on the file's vertices. Shape: [..., W, C] -> [..., V, C]."""
+        return values if self.identity else np.take(values, self.index, axis=-2)
+
+
+def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float = WELD_TOLERANCE) -> Weld:
+    """Merge vertices that share a position (within ``tolerance`` times the bounding-box diagonal); vertex
+    order and count of the file are untouched (see :class:`Weld`)."""
+    import trimesh
+
+    v = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    diagonal = float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
+    scaled = (v - v.min(0)) / max(diagonal * tolerance, 1e-300)
+    first, index = trimesh.grouping.unique_rows(np.round(scaled), keep_order=True)
+    order = np.argsort(first, kind="stable")  # welded vertices numbered by their first file vertex
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    index = rank[np.asarray(index).reshape(-1)]
+    first = np.asarray(first)[order]
+    welded = index[faces]
+    keep = (welded[:, 0] != welded[:, 1]) & (welded[:, 1] != welded[:, 2]) & (welded[:, 0] != welded[:, 2])
+    return Weld(index.astype(np.int64), first.astype(np.int64), np.ascontiguousarray(welded[keep], np.int32))
+
+
 def linear_to_srgb(c: np.ndarray) -> np.ndarray:
     c = np.clip(c, 0.0, 1.0)
     return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055).astype(np.float32)

@@ -1,6 +1,8 @@
 """How rigid is the ground truth of each benchmark case? Its ARAP energy against the rest pose (the
 refinement's regulariser: cotangent weights, plain and robust; frames 1..T-1) and its mean edge-length
-distortion (over all frames, frame 0 included, like the benchmark's edge metric).
+distortion (over all frames, frame 0 included, like the benchmark's edge metric). The ARAP energy is
+taken on the welded surface, as the refinement takes it (render.io.mesh.weld: the real assets' files
+split every vertex at seams).
 
     python tests/benchmarks/gt_rigidity.py [--cases NAME,...] [--json OUT]
 
@@ -17,17 +19,20 @@ import torch
 from feedforward.metrics import edge_length_distortion
 from refine.benchmark import DEFAULT_ASSETS_DIR, cases
 from regularizers.arap import ARAPLoss
+from render.io.mesh import weld
 
 ROBUST = (0.02, 0.1)
 
 
 def rigidity(vertices: np.ndarray, faces: np.ndarray) -> dict:
     """Shape: vertices [T, V, 3] (frame 0 the rest pose) -> GT ARAP (plain and robust) and edge distortion."""
+    row = {"edge_distortion": float(edge_length_distortion(vertices[0], vertices, faces))}
+    welded = weld(vertices[0], faces)
+    vertices = vertices[:, welded.first]
     rest, frames = vertices[0], torch.as_tensor(vertices[1:])
-    row = {"edge_distortion": float(edge_length_distortion(rest, vertices, faces))}
     with torch.no_grad():
         for c in (0.0,) + ROBUST:
-            row["arap" if c == 0 else f"arap_robust_{c:g}"] = float(ARAPLoss(rest, faces, robust=c)(frames))
+            row["arap" if c == 0 else f"arap_robust_{c:g}"] = float(ARAPLoss(rest, welded.faces, robust=c)(frames))
     return row
 
 
