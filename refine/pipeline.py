@@ -27,7 +27,7 @@ from render.console import make_console, progress
 from render.errors import CameraError, InputError, OutputError, VideoError
 from render.io.atomic import atomic_dir
 from render.io.export import save_npz, write_morph_glb
-from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh
+from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh, weld
 from render.io.video import iter_frames, label as _label, write_video
 
 from .align import Similarity, align_to_frame0, frame0_iou
@@ -192,9 +192,12 @@ def _report_md(report: dict) -> str:
     mesh_name = Path(report["inputs"]["mesh"]).name if report["inputs"]["mesh"] else f"a mesh {report['inputs']['mesh_source']} from frame 0"
     lines = [f"# refine report: {Path(report['inputs']['videos'][0]).name} + {mesh_name}", "",
              f"{report['frames']} frames, {report['vertices']:,} vertices, {report['fps']:g} fps; "
-             f"{report['refine']['iters']} refinement iterations ({report['refinement'].get('stopped', 'skipped')}).", "",
-             "| output | input-view silhouette IoU (higher is better) | input-view perceptual distance (lower is better) |",
-             "|---|---|---|"]
+             f"{report['refine']['iters']} refinement iterations ({report['refinement'].get('stopped', 'skipped')}).", ""]
+    if report.get("points", report["vertices"]) < report["vertices"]:
+        lines += [f"The mesh file splits its vertices at seams: {report['vertices']:,} vertices on {report['points']:,} "
+                  "points, refined as one surface; the vertices of a point move together.", ""]
+    lines += ["| output | input-view silhouette IoU (higher is better) | input-view perceptual distance (lower is better) |",
+              "|---|---|---|"]
     for name, m in report["metrics"].items():
         lines.append(f"| {name} | {m['input_iou']:.4f} | {m['input_perceptual']:.4f} |")
     lines += ["", "| stage | seconds |", "|---|---|"]
@@ -428,7 +431,8 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
             "inputs": {"videos": [str(v) for v in videos], "mesh": str(mesh_path) if mesh_path else None,
                        "camera": config.camera, "mesh_source": inputs.mesh_source, "masks": inputs.masks},
             "command": asdict(config), "refine": {**asdict(rcfg), "regularized_frames_used": extra_frames},
-            "frames": num_frames, "vertices": num_vertices, "faces": int(len(mesh.faces)), "fps": inputs.fps,
+            "frames": num_frames, "vertices": num_vertices, "faces": int(len(mesh.faces)),
+            "points": int(len(weld(mesh.vertices, mesh.faces).first)), "fps": inputs.fps,
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
             "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "metrics": metrics,

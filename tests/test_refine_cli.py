@@ -82,6 +82,28 @@ def test_refine_end_to_end_with_every_export(tiny, tmp_path):
     assert result["mean_distance"] >= 0
 
 
+def test_a_mesh_file_split_at_seams_keeps_its_seams_closed(tiny, tmp_path):
+    """The sphere stored as separate triangles (as flat-shaded or UV-seamed files are): the outputs keep the
+    file's 960 vertices, the duplicates of each of the 162 points move together, and the report says so."""
+    m = trimesh.load(tiny / "ball.ply", process=False)
+    soup = trimesh.Trimesh(np.asarray(m.vertices)[m.faces].reshape(-1, 3), np.arange(3 * len(m.faces)).reshape(-1, 3),
+                           vertex_colors=np.asarray(m.visual.vertex_colors)[m.faces].reshape(-1, 4), process=False)
+    soup.export(tmp_path / "soup.ply")
+    out = tmp_path / "out"
+    assert _run([str(tiny / "ball.mp4"), "--mesh", str(tmp_path / "soup.ply"), "--out", str(out), "--iters", "2",
+                 "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--no-compare-video"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert (report["vertices"], report["points"]) == (960, 162)
+    assert "960 vertices on 162 points" in (out / "report.md").read_text()
+    mesh = load_mesh(tmp_path / "soup.ply")
+    same = np.all(mesh.vertices[:, None] == mesh.vertices[None], axis=-1)  # [V, V] duplicates in the file
+    for name in ("raw", "refined"):
+        v = load_npz(out / f"{name}.npz").vertices
+        assert v.shape == (4, 960, 3) and np.array_equal(v[0], mesh.vertices)
+        i, j = np.nonzero(same)
+        assert np.array_equal(v[:, i], v[:, j])  # no cracks in any frame
+
+
 def test_escalation_is_reported(tiny, tmp_path):
     out = tmp_path / "out"
     rc = _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
