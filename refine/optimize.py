@@ -360,7 +360,8 @@ class Refiner:
 
     def refine(self, raw: np.ndarray, views: list[View], callback: Callable[[int, dict], None] | None = None) -> RefineResult:
         """Shape: raw [T, V, 3] (normalised space) -> :class:`RefineResult`. Vertices that share a position
-        in the rest mesh (seams) share one position in every frame of the result (their raw mean before)."""
+        in the rest mesh (seams) share one position in every frame of the result; where the result is the raw
+        frames (no iterations, or a run that diverged from the start), that is the mean of their raw positions."""
         raw = np.asarray(raw, np.float32)
         if raw.ndim != 3 or raw.shape[1:] != self.rest.shape:
             raise InputError(f"raw frames must have shape [T, {len(self.rest)}, 3], got {raw.shape}")
@@ -466,8 +467,9 @@ class Refiner:
     def _optimize(self, raw: np.ndarray, targets, trainable: np.ndarray,
                   callback: Callable[[int, dict], None] | None,
                   probe: tuple[set[int], Callable[[int, np.ndarray], bool]] | None = None) -> RefineResult:
-        """One refinement run of ``self.config`` from the raw frames. ``probe``: after each of the given
-        step counts, ``fn(steps, frames [T, V, 3])`` sees the current frames and returns True to stop."""
+        """One refinement run of ``self.config`` from the raw frames, on the welded vertices (raw [T, W, 3],
+        result [T, W, 3]; ``Refiner.weld``). ``probe``: after each of the given step counts,
+        ``fn(steps, frames [T, W, 3])`` sees the current frames and returns True to stop."""
         cfg = self.config
         start = time.perf_counter()
         num_frames = len(raw)
@@ -562,7 +564,8 @@ class Refiner:
 
     @staticmethod
     def _frames(model: DeformationGraph, raw: np.ndarray, frames: np.ndarray) -> np.ndarray:
-        """All frames [T, V, 3]: the model's at ``frames`` (without gradients, 16 at a time), raw elsewhere."""
+        """All frames [T, W, 3] (welded vertices): the model's at ``frames`` (without gradients, 16 at a time),
+        raw elsewhere."""
         out = raw.copy()
         raw_t = torch.as_tensor(raw)
         with torch.no_grad():

@@ -432,7 +432,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
                        "camera": config.camera, "mesh_source": inputs.mesh_source, "masks": inputs.masks},
             "command": asdict(config), "refine": {**asdict(rcfg), "regularized_frames_used": extra_frames},
             "frames": num_frames, "vertices": num_vertices, "faces": int(len(mesh.faces)),
-            "points": int(len(weld(mesh.vertices, mesh.faces).first)), "fps": inputs.fps,
+            "points": int(len(weld(rest, mesh.faces).first)), "fps": inputs.fps,  # as the refiner welds it
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
             "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "metrics": metrics,

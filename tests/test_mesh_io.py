@@ -195,6 +195,22 @@ def test_weld_merges_seam_duplicates_and_keeps_the_file_order():
     near = np.asarray(box.vertices, np.float64).copy()
     near[0] += 1e-4
     assert weld(np.concatenate([near, box.vertices[:1]]), box.faces).identity
+    # the tolerance is a distance: float32 neighbours one ulp apart merge wherever they lie, 2 tolerances do not
+    one = np.float32(0.5)
+    ulp = np.array([[one, 0, 0], [np.nextafter(one, np.float32(1)), 0, 0], [0, 1, 0], [1, 0, 0]], np.float32)
+    assert weld(ulp, np.array([[0, 2, 3], [1, 2, 3]])).index.tolist() == [0, 0, 1, 2]
+    apart = ulp.copy()
+    apart[1, 0] = 0.5 + 2e-7 * np.sqrt(2)  # diagonal sqrt(2): 2 tolerances apart
+    assert weld(apart, np.array([[0, 2, 3], [1, 2, 3]])).identity
+    with pytest.raises(ValueError):
+        w.reduce(np.zeros(len(v)))  # [V] without a channel axis
+    # a larger soup, with denormals flushed as the commands and the tests run (scipy's cKDTree crashed there)
+    sphere = trimesh.creation.icosphere(2)
+    sv, sf = _soup(sphere)
+    assert (np.array([1e-300]) * 1e-10)[0] == 0.0  # flushed (tests/conftest.py)
+    ws = weld(sv, sf)
+    assert len(ws.first) == len(sphere.vertices) and (np.array([1e-300]) * 1e-10)[0] == 0.0  # mode restored
+    np.testing.assert_array_equal(ws.reduce(np.stack([sv, sv])), np.stack([sv[ws.first]] * 2))  # exact mean
     # faces that collapse when welded are dropped from the welded topology
     tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0]], np.float32)
     assert len(weld(tri, np.array([[0, 1, 2], [0, 1, 3]])).faces) == 1

@@ -1,5 +1,7 @@
 """refine/: the deformation graph, the optimiser (recovery, guard, retargeting) and the alignment step."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -162,6 +164,14 @@ def test_a_mesh_split_at_seams_is_refined_as_one_surface():
     before = np.linalg.norm(soup_v - gt_soup, axis=-1)[1:].mean()
     after = np.linalg.norm(result.vertices - gt_soup, axis=-1)[1:].mean()
     assert after < 0.4 * before, (before, after)
+    # without iterations the result is the raw frames with each point's duplicates averaged
+    index = refiner.weld.index
+    mean = np.stack([raw[:, index == j].mean(1) for j in range(index.max() + 1)], 1)[:, index]
+    zero = Refiner(soup_v, soup_f, soup_c, replace(cfg, iters=0)).refine(raw, [])
+    np.testing.assert_allclose(zero.vertices, mean, atol=1e-7)
+    # the static start, in the file's layout: every frame is frame 0
+    start, info = Refiner(soup_v, soup_f, soup_c, replace(cfg, start="static")).choose_start(raw, [], np.arange(1, 3))
+    assert info == {"start": "static"} and start.shape == raw.shape and (start == soup_v).all()
 
 
 def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor():

@@ -7,6 +7,7 @@ space as video pixels, so that rendered vertex colours compare directly with inp
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -152,7 +153,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 WELD_TOLERANCE = 1e-7
-"""Vertices closer than this fraction of the bounding-box diagonal are one point of the surface."""
+"""Vertices closer than this fraction of the bounding-box diagonal (directly or through a chain of such
+vertices) are one point of the surface."""
 
 
 @dataclass(frozen=True)
@@ -165,8 +167,9 @@ class Weld:
     network's normals and surface. Everything given back is expanded to the file's vertices, so duplicates
     move together and seams do not tear.
 
-    Shape: index [V] (file vertex -> welded vertex); first [W] (welded vertex -> its first file vertex);
-    faces [F', 3] over welded vertices (faces that collapse to an edge or a point are dropped).
+    Shape: index [V] (file vertex -> welded vertex); first [W] (welded vertex -> its first file vertex,
+    welded vertices numbered in that order); faces [F', 3] over welded vertices (faces that collapse to an
+    edge or a point are dropped).
     """
 
     index: np.ndarray
@@ -179,39 +182,77 @@ class Weld:
         return len(self.first) == len(self.index)
 
     def reduce(self, values: np.ndarray) -> np.ndarray:
-        """Mean over each welded vertex's duplicates. Shape: [..., V, C] -> [..., W, C]."""
+        """Mean over each welded vertex's duplicates, in the input's dtype. Shape: [..., V, C] -> [..., W, C]."""
         values = np.asarray(values)
+        if values.ndim < 2 or values.shape[-2] != len(self.index):
+            raise ValueError(f"expected values of shape [..., {len(self.index)}, C], got {values.shape}")
         if self.identity:
             return values
+        order = np.argsort(self.index, kind="stable")
+        counts = np.bincount(self.index, minlength=len(self.first))[:, None]
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         flat = values.reshape((-1,) + values.shape[-2:])
-        out = np.zeros((len(flat), len(self.first), flat.shape[-1]), np.float64)
-        np.add.at(out, (slice(None), self.index), flat)
-        out /= np.bincount(self.index, minlength=len(self.first))[None, :, None]
-        return out.reshape(values.shape[:-2] + out.shape[-2:]).astype(values.dtype)
+        out = np.empty((len(flat), len(self.first), flat.shape[-1]), values.dtype)
+        for i in range(0, len(flat), 16):  # in float64 (equal duplicates stay exact), 16 frames at a time
+            sums = np.add.reduceat(np.take(flat[i:i + 16], order, axis=1), starts, axis=1, dtype=np.float64)
+            out[i:i + 16] = sums / counts
+        return out.reshape(values.shape[:-2] + out.shape[-2:])
 
     def expand(self, values: np.ndarray) -> np.ndarray:
         """Welded values back on the file's vertices. Shape: [..., W, C] -> [..., V, C]."""
         return values if self.identity else np.take(values, self.index, axis=-2)
 
 
-def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float = WELD_TOLERANCE) -> Weld:
-    """Merge vertices that share a position (within ``tolerance`` times the bounding-box diagonal); vertex
-    order and count of the file are untouched (see :class:`Weld`)."""
-    import trimesh
+@contextmanager
+def _denormals_kept():
+    """Denormal floats kept (not flushed to zero) inside the block. The commands flush them for speed
+    (``torch.set_flush_denormal``), and scipy's cKDTree then crashes (segmentation fault, measured with
+    scipy 1.17) on point sets with duplicate points."""
+    flushed = (np.array([1e-300]) * 1e-10)[0] == 0.0  # the calling thread's current mode
+    if not flushed:
+        yield
+        return
+    import torch
 
-    v = np.asarray(vertices, np.float64)
-    faces = np.asarray(faces, np.int64)
-    diagonal = float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
-    scaled = (v - v.min(0)) / max(diagonal * tolerance, 1e-300)
-    first, index = trimesh.grouping.unique_rows(np.round(scaled), keep_order=True)
-    order = np.argsort(first, kind="stable")  # welded vertices numbered by their first file vertex
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    index = rank[np.asarray(index).reshape(-1)]
-    first = np.asarray(first)[order]
+    torch.set_flush_denormal(False)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(True)
+
+
+def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float = WELD_TOLERANCE) -> Weld:
+    """Merge vertices that share a position (closer than ``tolerance`` times the bounding-box diagonal);
+    vertex order and count of the file are untouched (see :class:`Weld`)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    n = len(v)
+    index = np.arange(n)
+    if n > 1:
+        radius = float(np.linalg.norm(v.max(0) - v.min(0))) * tolerance
+        if radius > 0:
+            with _denormals_kept():
+                pairs = cKDTree(v).query_pairs(radius, output_type="ndarray")
+        else:  # every vertex at one position
+            pairs = np.stack([np.zeros(n - 1, np.int64), np.arange(1, n)], axis=1)
+        if len(pairs):
+            graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+            labels = connected_components(graph, directed=False)[1]
+            # number the welded vertices in the order of their first file vertex
+            first_of_label = np.full(labels.max() + 1, n)
+            np.minimum.at(first_of_label, labels, index)
+            rank = np.empty_like(first_of_label)
+            rank[np.argsort(first_of_label, kind="stable")] = np.arange(len(first_of_label))
+            index = rank[labels]
+    first = np.full(index.max() + 1 if n else 0, n, np.int64)
+    np.minimum.at(first, index, np.arange(n))
     welded = index[faces]
     keep = (welded[:, 0] != welded[:, 1]) & (welded[:, 1] != welded[:, 2]) & (welded[:, 0] != welded[:, 2])
-    return Weld(index.astype(np.int64), first.astype(np.int64), np.ascontiguousarray(welded[keep], np.int32))
+    return Weld(index.astype(np.int64), first, np.ascontiguousarray(welded[keep], np.int32))
 
 
 def linear_to_srgb(c: np.ndarray) -> np.ndarray:

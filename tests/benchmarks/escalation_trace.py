@@ -42,13 +42,14 @@ def main() -> None:
             targets = refiner.prepare(views, len(raw))
             probes, start = [], time.time()
 
-            def probe(steps: int, frames: np.ndarray) -> bool:
-                probes.append([steps, refiner.input_iou(frames, views, trainable), time.time() - start])
+            def probe(steps: int, frames: np.ndarray) -> bool:  # frames on the welded vertices, as _optimize's
+                probes.append([steps, refiner.input_iou(refiner.weld.expand(frames), views, trainable), time.time() - start])
                 print(case_name, steps, f"{probes[-1][1]:.4f}", f"{probes[-1][2]:.1f}", flush=True)
                 return False
 
-            result = refiner._optimize(raw, targets, trainable, None, (set(range(args.every, wider.iters + 1, args.every)), probe))
-            final = refiner.input_iou(result.vertices, views, trainable)
+            result = refiner._optimize(refiner.weld.reduce(raw), targets, trainable, None,
+                                       (set(range(args.every, wider.iters + 1, args.every)), probe))
+            final = refiner.input_iou(refiner.weld.expand(result.vertices), views, trainable)
             print(case_name, "final", f"{final:.4f}", flush=True)
             out[case_name] = {"probes": probes, "final": final}
             if args.out:
