@@ -27,7 +27,7 @@ from render.console import make_console, progress
 from render.errors import CameraError, InputError, OutputError, VideoError
 from render.io.atomic import atomic_dir
 from render.io.export import save_npz, write_morph_glb
-from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh, weld
+from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh
 from render.io.video import iter_frames, label as _label, write_video
 
 from .align import Similarity, align_to_frame0, frame0_iou
@@ -432,7 +432,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
                        "camera": config.camera, "mesh_source": inputs.mesh_source, "masks": inputs.masks},
             "command": asdict(config), "refine": {**asdict(rcfg), "regularized_frames_used": extra_frames},
             "frames": num_frames, "vertices": num_vertices, "faces": int(len(mesh.faces)),
-            "points": int(len(weld(rest, mesh.faces).first)), "fps": inputs.fps,  # as the refiner welds it
+            "points": int(len(refiner.weld.first)), "fps": inputs.fps,
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
             "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "metrics": metrics,

@@ -231,7 +231,7 @@ def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float = WELD_TOLERA
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
     faces = np.asarray(faces, np.int64).reshape(-1, 3)
     n = len(v)
-    index = np.arange(n)
+    labels = np.arange(n)
     if n > 1:
         radius = float(np.linalg.norm(v.max(0) - v.min(0))) * tolerance
         if radius > 0:
@@ -242,17 +242,15 @@ def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float = WELD_TOLERA
         if len(pairs):
             graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
             labels = connected_components(graph, directed=False)[1]
-            # number the welded vertices in the order of their first file vertex
-            first_of_label = np.full(labels.max() + 1, n)
-            np.minimum.at(first_of_label, labels, index)
-            rank = np.empty_like(first_of_label)
-            rank[np.argsort(first_of_label, kind="stable")] = np.arange(len(first_of_label))
-            index = rank[labels]
-    first = np.full(index.max() + 1 if n else 0, n, np.int64)
-    np.minimum.at(first, index, np.arange(n))
+    # welded vertices numbered in the order of their first file vertex
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    index, first = rank[inverse.reshape(-1)], first[order]
     welded = index[faces]
     keep = (welded[:, 0] != welded[:, 1]) & (welded[:, 1] != welded[:, 2]) & (welded[:, 0] != welded[:, 2])
-    return Weld(index.astype(np.int64), first, np.ascontiguousarray(welded[keep], np.int32))
+    return Weld(index.astype(np.int64), first.astype(np.int64), np.ascontiguousarray(welded[keep], np.int32))
 
 
 def linear_to_srgb(c: np.ndarray) -> np.ndarray:
