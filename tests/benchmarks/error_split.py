@@ -1,0 +1,96 @@
+"""Where is the error? For benchmark cases, the static, raw and refined frames against the ground truth:
+the squared error (Rec MSE) before and after removing each frame's best rigid motion (Procrustes), the
+centroid's error along the input camera's axis (depth) and across it, the per-vertex error along the
+view rays and across them, and the same split for the stuck parts of the sticking cases (per part).
+
+    python tests/benchmarks/error_split.py --cases torus-wave,arms_against [--save DIR]
+
+Runs the shipped network and the default refinement on each case (about 2-3 minutes per case on 2
+cores); ``--save`` keeps the frames as DIR/CASE.npz. Figures in docs/refinement.md ("Torus wave and
+raised arms")."""
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from feedforward.data.procedural import generate
+from refine.benchmark import DEFAULT_ASSETS_DIR, cases, evaluation_configs, raw_method, refine_method, static_method
+from render.camera import default_camera
+
+
+def procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a`` [V, 3] moved by the rotation and translation that best map it onto ``b`` (no reflection)."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    return (a - ca) @ (vt.T @ d @ u.T).T + cb
+
+
+def split(pred: np.ndarray, gt: np.ndarray, position: np.ndarray, axis: np.ndarray, mask=None) -> dict:
+    """Error figures of ``pred`` against ``gt`` [T, V, 3] for a camera at ``position`` looking along ``axis``."""
+    err = pred - gt
+    ray = gt - position
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    along = (err * ray).sum(-1)
+    across = err - along[..., None] * ray
+    m = slice(None) if mask is None else mask
+    row = {"l2": float(np.linalg.norm(err[:, m], axis=-1).mean()),
+           "ray_rms": float(np.sqrt((along[:, m] ** 2).mean())),
+           "across_rms": float(np.sqrt((across[:, m] ** 2).sum(-1).mean())),
+           "gt_motion": float(np.linalg.norm(gt[:, m] - gt[:1, m], axis=-1).mean())}
+    if mask is None:
+        row["rec_mse"] = float((err ** 2).sum(-1).mean())
+        row["rec_mse_rigid_removed"] = float(np.mean([((procrustes(p, g) - g) ** 2).sum(-1).mean()
+                                                      for p, g in zip(pred, gt)]))
+        c = pred.mean(1) - gt.mean(1)
+        depth = c @ axis
+        row["centroid_depth_rms"] = float(np.sqrt((depth ** 2).mean()))
+        row["centroid_across_rms"] = float(np.sqrt(((c - depth[:, None] * axis) ** 2).sum(-1).mean()))
+        row["centroid_depth_towards_camera"] = [round(float(x), 4) for x in -(pred.mean(1) - pred[:1].mean(1)) @ axis]
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cases", required=True, help="comma-separated substrings of benchmark case names")
+    parser.add_argument("--save", type=Path, help="folder for the frames (CASE.npz)")
+    args = parser.parse_args()
+    configs = {f"{c.family}-{c.motion}-{c.seed}": c for c, _ in evaluation_configs()}
+    for name, build in cases(256, DEFAULT_ASSETS_DIR, only=args.cases.split(",")):
+        case = build()
+        gt = np.asarray(case.gt.vertices, np.float64)
+        size = case.video.shape[1]
+        camera = default_camera(size, size)
+        position = np.asarray(camera.position, np.float64)
+        axis = np.asarray(camera.target, np.float64) - position
+        axis /= np.linalg.norm(axis)
+        preds = {"static": static_method(case), "raw": raw_method(case), "refined": refine_method()(case)}
+        print(f"== {name}  (input mask area relative to frame 0: max "
+              f"{(case.masks.reshape(len(case.masks), -1).mean(1) / case.masks[0].mean()).max():.2f})")
+        print("   ground truth centroid towards the camera:",
+              [round(float(x), 4) for x in -(gt.mean(1) - gt[:1].mean(1)) @ axis][::4])
+        for method, pred in preds.items():
+            pred = np.asarray(pred, np.float64)
+            row = split(pred, gt, position, axis)
+            print(f"   {method:8s} Rec MSE {row['rec_mse']:.5f} (per-frame rigid motion removed {row['rec_mse_rigid_removed']:.5f})"
+                  f"  centroid error: depth {row['centroid_depth_rms']:.4f} across {row['centroid_across_rms']:.4f}"
+                  f"  vertices: along rays {row['ray_rms']:.4f} across {row['across_rms']:.4f}")
+            if method != "static":
+                print(f"   {'':8s} centroid towards the camera: {row['centroid_depth_towards_camera'][::4]}")
+            if case.stuck.any() and name in configs:
+                asset = generate(configs[name])
+                for i, part in enumerate(asset.part_names):
+                    mask = (asset.parts == i) & case.stuck
+                    if mask.sum() >= 20:
+                        p = split(pred, gt, position, axis, mask)
+                        print(f"   {'':8s} stuck part {part:10s} ({mask.sum()} vertices): L2 {p['l2']:.4f}"
+                              f" along rays {p['ray_rms']:.4f} across {p['across_rms']:.4f} (ground-truth motion {p['gt_motion']:.4f})")
+        if args.save:
+            args.save.mkdir(parents=True, exist_ok=True)
+            np.savez(args.save / f"{name}.npz", gt=gt, faces=case.gt.faces, **{k: np.asarray(v) for k, v in preds.items()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
