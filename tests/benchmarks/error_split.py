@@ -1,7 +1,8 @@
 """Where is the error? For benchmark cases, the static, raw and refined frames against the ground truth:
 the squared error (Rec MSE) before and after removing each frame's best rigid motion (Procrustes), the
-centroid's error along the input camera's axis (depth) and across it, the per-vertex error along the
-view rays and across them, and the same split for the stuck parts of the sticking cases (per part).
+centroid's error along the input camera's axis (depth) and across it, its motion towards the camera, the
+per-vertex error along the view rays and across them (root mean square), and the same split for the
+stuck parts of the sticking cases (per part).
 
     python tests/benchmarks/error_split.py --cases torus-wave,arms_against [--save DIR]
 
@@ -28,7 +29,9 @@ def procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def split(pred: np.ndarray, gt: np.ndarray, position: np.ndarray, axis: np.ndarray, mask=None) -> dict:
-    """Error figures of ``pred`` against ``gt`` [T, V, 3] for a camera at ``position`` looking along ``axis``."""
+    """Error figures of ``pred`` against ``gt`` [T, V, 3] for a camera at ``position`` [3] looking along the
+    unit vector ``axis`` [3], over all vertices or the vertices of ``mask`` [V] (bool). ``l2``: the mean
+    distance; ``ray_rms`` / ``across_rms``: root-mean-square error along the view rays / across them."""
     err = pred - gt
     ray = gt - position
     ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
@@ -47,8 +50,14 @@ def split(pred: np.ndarray, gt: np.ndarray, position: np.ndarray, axis: np.ndarr
         depth = c @ axis
         row["centroid_depth_rms"] = float(np.sqrt((depth ** 2).mean()))
         row["centroid_across_rms"] = float(np.sqrt(((c - depth[:, None] * axis) ** 2).sum(-1).mean()))
-        row["centroid_depth_towards_camera"] = [round(float(x), 4) for x in -(pred.mean(1) - pred[:1].mean(1)) @ axis]
+        row["centroid_towards_camera"] = -(pred.mean(1) - pred[:1].mean(1)) @ axis  # [T]
     return row
+
+
+def _towards(values: np.ndarray) -> str:
+    """A centroid's motion towards the camera [T]: its range over all frames, and every 4th frame."""
+    return (f"min {values.min():+.4f} max {values.max():+.4f}; every 4th frame "
+            f"{[round(float(x), 4) for x in values[::4]]}")
 
 
 def main() -> int:
@@ -68,8 +77,8 @@ def main() -> int:
         preds = {"static": static_method(case), "raw": raw_method(case), "refined": refine_method()(case)}
         print(f"== {name}  (input mask area relative to frame 0: max "
               f"{(case.masks.reshape(len(case.masks), -1).mean(1) / case.masks[0].mean()).max():.2f})")
-        print("   ground truth centroid towards the camera:",
-              [round(float(x), 4) for x in -(gt.mean(1) - gt[:1].mean(1)) @ axis][::4])
+        print(f"   ground truth centroid towards the camera: {_towards(-(gt.mean(1) - gt[:1].mean(1)) @ axis)}")
+        asset = generate(configs[name]) if case.stuck.any() and name in configs else None
         for method, pred in preds.items():
             pred = np.asarray(pred, np.float64)
             row = split(pred, gt, position, axis)
@@ -77,18 +86,17 @@ def main() -> int:
                   f"  centroid error: depth {row['centroid_depth_rms']:.4f} across {row['centroid_across_rms']:.4f}"
                   f"  vertices: along rays {row['ray_rms']:.4f} across {row['across_rms']:.4f}")
             if method != "static":
-                print(f"   {'':8s} centroid towards the camera: {row['centroid_depth_towards_camera'][::4]}")
-            if case.stuck.any() and name in configs:
-                asset = generate(configs[name])
+                print(f"   {'':8s} centroid towards the camera: {_towards(row['centroid_towards_camera'])}")
+            if asset is not None:
                 for i, part in enumerate(asset.part_names):
                     mask = (asset.parts == i) & case.stuck
                     if mask.sum() >= 20:
                         p = split(pred, gt, position, axis, mask)
-                        print(f"   {'':8s} stuck part {part:10s} ({mask.sum()} vertices): L2 {p['l2']:.4f}"
-                              f" along rays {p['ray_rms']:.4f} across {p['across_rms']:.4f} (ground-truth motion {p['gt_motion']:.4f})")
+                        print(f"   {'':8s} stuck part {part:10s} ({mask.sum()} vertices): mean L2 {p['l2']:.4f}, rms along rays"
+                              f" {p['ray_rms']:.4f} across {p['across_rms']:.4f} (ground-truth motion, mean L2 {p['gt_motion']:.4f})")
         if args.save:
             args.save.mkdir(parents=True, exist_ok=True)
-            np.savez(args.save / f"{name}.npz", gt=gt, faces=case.gt.faces, **{k: np.asarray(v) for k, v in preds.items()})
+            np.savez(args.save / (name.replace(":", "_") + ".npz"), gt=gt, faces=case.gt.faces, **{k: np.asarray(v) for k, v in preds.items()})
     return 0
 
 
