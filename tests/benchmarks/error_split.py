@@ -14,18 +14,20 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from feedforward.data.procedural import generate
 from refine.benchmark import DEFAULT_ASSETS_DIR, cases, evaluation_configs, raw_method, refine_method, static_method
+from regularizers.arap import rotation_from_covariance
 from render.camera import default_camera
 
 
 def procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a`` [V, 3] moved by the rotation and translation that best map it onto ``b`` (no reflection)."""
+    """``a`` [V, 3] moved by the rotation and translation that best map it onto ``b`` (the ARAP
+    regulariser's Procrustes: no reflection)."""
     ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    return (a - ca) @ (vt.T @ d @ u.T).T + cb
+    rot = rotation_from_covariance(torch.from_numpy((a - ca).T @ (b - cb)), 1e-12).numpy()
+    return (a - ca) @ rot.T + cb
 
 
 def split(pred: np.ndarray, gt: np.ndarray, position: np.ndarray, axis: np.ndarray, mask=None) -> dict:
