@@ -22,6 +22,7 @@ faces and colours, and the duplicates of a point get one position in every frame
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
@@ -49,6 +50,22 @@ LONG_CLIP_FRAMES = 64
 AUTO_REGULARIZED_FRAMES = 16
 METRIC_SIZE = 256
 """Longer side, in pixels, at which the input-view fit is judged (escalation; the benchmark's size)."""
+
+
+@contextlib.contextmanager
+def _deterministic_torch(on: bool):
+    """torch's deterministic algorithms while refining (with two CPU threads, ``index_add`` and the
+    backward of indexing, in the graph fit and the losses, sum in a varying order); the previous setting
+    afterwards."""
+    if not on:
+        yield
+        return
+    before, warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=warn)
 
 
 @dataclass
@@ -161,6 +178,10 @@ class RefineConfig:
     docs/refinement.md); 0: always run it to the end."""
     escalate_trial_slack: float = 0.1
     """How far below the first run's input IoU the escalated run may be at the trial check."""
+    escalate_attempts: int = 2
+    """Escalated runs tried, each from the raw frames with its own seed, while each is stopped at its trial
+    check (which wider run a clip gets can depend on its seed: on Parrot two of four seeds ended in a worse
+    basin, each far below at the trial check; docs/refinement.md); 1: one attempt."""
     escalate_w_depth: float = 0.0
     """Depth-term weight of the escalated refinement (-1: the same as ``w_depth``; default 0: the wider run
     may move in depth, which a wing flap seen from the front needs; docs/refinement.md)."""
@@ -177,12 +198,17 @@ class RefineConfig:
     mode: str = "reconstruct"
     """``reconstruct`` (the mesh is the object in the video) or ``retarget`` (no image terms)."""
     seed: int = 0
+    deterministic: bool = True
+    """Bitwise the same result for the same input and seed: the renderer on one Dr.Jit thread (several sum
+    the vertex gradients in a varying order) and torch's deterministic algorithms. Off: faster on two cores
+    (the speed benchmark: 101 s against 124 s), and results vary in the last bits from run to run, which an
+    escalation decision can amplify (docs/refinement.md, "Reproducible runs")."""
     variant: str | None = None
     """Mitsuba variant override."""
 
     def __post_init__(self):
         for name in ("iters", "frames_per_iter", "spp", "nodes", "node_neighbors", "keyframe_every", "regularized_frames",
-                     "escalate_keyframe_every"):
+                     "escalate_keyframe_every", "escalate_attempts"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise InputError(f"{name} must be an integer, got {value!r}")
@@ -205,6 +231,8 @@ class RefineConfig:
                              f"and {self.escalate_trial_slack}")
         if not (self.escalate_w_depth == -1 or (math.isfinite(self.escalate_w_depth) and self.escalate_w_depth >= 0)):
             raise InputError(f"escalate_w_depth must be -1 (as w_depth) or finite and >= 0, got {self.escalate_w_depth}")
+        if not 1 <= self.escalate_attempts <= 10:
+            raise InputError(f"escalate_attempts must lie in [1, 10], got {self.escalate_attempts}")
         if not -1 <= self.regularized_frames <= 100_000:
             raise InputError(f"regularized_frames must be -1 (auto) or in [0, 100000], got {self.regularized_frames}")
         if self.mode not in ("reconstruct", "retarget"):
@@ -325,7 +353,9 @@ class Refiner:
             from render.renderer import RenderConfig, Renderer
 
             self._renderer = Renderer(self.faces, self.colors, RenderConfig(spp=self.config.spp, seed=self.config.seed,
-                                                                            variant=self.config.variant))
+                                                                            variant=self.config.variant,
+                                                                            threads=1 if self.config.deterministic
+                                                                            else None))
         return self._renderer
 
     def _targets(self, views: list[View], num_frames: int):
@@ -367,7 +397,8 @@ class Refiner:
             raise InputError(f"raw frames must have shape [T, {len(self.rest)}, 3], got {raw.shape}")
         if not np.isfinite(raw).all():
             raise InputError("raw frames contain NaN or infinite values")
-        result = self._refine(self.weld.reduce(raw), views, callback)
+        with _deterministic_torch(self.config.deterministic):
+            result = self._refine(self.weld.reduce(raw), views, callback)
         result.vertices = self.weld.expand(result.vertices)
         return result
 
@@ -388,17 +419,18 @@ class Refiner:
         iou = self._input_iou(result.vertices, views, trainable)
         stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
                    "kept": True}]
-        if iou < cfg.escalate_iou:
-            wider = cfg.escalated()
+        for attempt in range(cfg.escalate_attempts if iou < cfg.escalate_iou else 0):
+            # each attempt its own seed (mini-batch order, render samples): the wider run's basin can depend on it
+            wider = replace(cfg.escalated(), seed=cfg.seed + attempt)
 
-            def tagged(it: int, record: dict) -> None:
-                record["stage"] = 1  # the history shows which run a step belongs to
+            def tagged(it: int, record: dict, stage: int = len(stages)) -> None:
+                record["stage"] = stage  # the history shows which run a step belongs to
                 if callback is not None:
                     callback(it, record)
 
             trial = {}
 
-            def check(steps: int, frames: np.ndarray) -> bool:
+            def check(steps: int, frames: np.ndarray, trial: dict = trial) -> bool:
                 trial.update(steps=steps, input_iou=self._input_iou(frames, views, trainable))
                 return trial["input_iou"] < iou - cfg.escalate_trial_slack  # far below the first run: stop
 
@@ -412,13 +444,15 @@ class Refiner:
             iou2 = trial["input_iou"] if stopped_early else self._input_iou(second.vertices, views, trainable)
             keep = not stopped_early and iou2 >= iou + cfg.escalate_margin
             stages.append({"keyframe_every": wider.keyframe_every, "lr_scale": cfg.escalate_lr_scale,
-                           "w_depth": wider.w_depth, "input_iou": iou2, "kept": keep,
+                           "w_depth": wider.w_depth, "input_iou": iou2, "kept": keep, "seed": wider.seed,
                            **({"trial": trial} if trial else {}), "stopped_at_trial": stopped_early})
             if keep:
                 stages[0]["kept"] = False
                 second.history = result.history + second.history
                 second.restores += result.restores
                 result = second
+            if not stopped_early:
+                break  # judged at its end (kept or not): no further attempt
         result.stages = stages
         result.start = start_info
         result.seconds = time.perf_counter() - start

@@ -211,15 +211,21 @@ def _report_md(report: dict) -> str:
                   f"{begin['raw_iou']:.3f}, of the reference mesh left static {begin['static_iou']:.3f}; --start)."]
     stages = report["refinement"].get("stages") or []
     if len(stages) > 1:
-        first, second = stages
+        first, second = stages[0], stages[1]
         lines += ["", f"Escalation: the input-view IoU after refinement was {first['input_iou']:.3f}, below "
-                  f"--escalate-iou; a second run with keyframes every {second['keyframe_every']} frames and "
+                  f"--escalate-iou; a wider run with keyframes every {second['keyframe_every']} frames and "
                   f"learning rates x{second['lr_scale']:g}, depth-term weight {second.get('w_depth', 0):g} "
-                  f"(first run {first.get('w_depth', 0):g}), "
-                  + (f"was stopped after {second['trial']['steps']} steps (--escalate-trial) at {second['input_iou']:.3f}, "
-                     "below the first run: the first run was kept." if second.get("stopped_at_trial") else
-                     f"reached {second['input_iou']:.3f}, "
-                     + ("kept." if second["kept"] else "not enough of a gain: the first run was kept."))]
+                  f"(first run {first.get('w_depth', 0):g}), was tried {len(stages) - 1} time(s) "
+                  "(--escalate-attempts, each with its own seed):"]
+        for k, stage in enumerate(stages[1:], 1):
+            lines.append(f"- attempt {k}"
+                         + (f" (seed {stage['seed']})" if "seed" in stage else "") + ": "
+                         + (f"stopped after {stage['trial']['steps']} steps (--escalate-trial) at "
+                            f"{stage['input_iou']:.3f}, far below the first run." if stage.get("stopped_at_trial") else
+                            f"reached {stage['input_iou']:.3f}, "
+                            + ("kept." if stage["kept"] else "not enough of a gain.")))
+        if first["kept"]:
+            lines.append("The first run was kept.")
     elif stages:
         lines += ["", f"No escalation: the input-view IoU after refinement was {stages[0]['input_iou']:.3f}."]
     if report["refinement"].get("history_len"):

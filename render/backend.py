@@ -131,6 +131,7 @@ def mitsuba(variant: str | None = None, threads: int | None = None):
         except ImportError as exc:  # pragma: no cover - depends on the installation
             raise BackendError(f"mitsuba/drjit are not installed ({exc}); run `make setup`") from exc
         _STATE["mi"], _STATE["dr"] = mi, dr
+        _STATE["default_threads"] = dr.thread_count()
     mi, dr = _STATE["mi"], _STATE["dr"]
     chosen = requested
     if requested == "auto":
@@ -141,9 +142,22 @@ def mitsuba(variant: str | None = None, threads: int | None = None):
         raise BackendError(f"this Mitsuba build lacks the {chosen} variant")
     if mi.variant() != chosen:
         mi.set_variant(chosen)
-    if threads is not None and chosen.startswith("llvm"):
-        dr.set_thread_count(int(threads))
+    set_threads(threads)
     return mi
+
+
+def set_threads(threads: int | None) -> None:
+    """Dr.Jit worker threads of the LLVM backend: ``threads``, or with None the count Dr.Jit started
+    with (one per core). The count is global to the process, so a renderer that needs its own (one
+    thread: bitwise-reproducible gradients) sets it before each render."""
+    dr = _STATE.get("dr")
+    if dr is None or not _STATE["mi"].variant().startswith("llvm"):
+        return
+    target = _STATE["default_threads"] if threads is None else int(threads)
+    if target < 1:
+        raise BackendError(f"the render thread count must be >= 1, got {target}")
+    if dr.thread_count() != target:
+        dr.set_thread_count(target)
 
 
 def drjit():

@@ -50,7 +50,9 @@ class RenderConfig:
     variant: str | None = None
     """Mitsuba variant: llvm_ad_rgb, cuda_ad_rgb or auto (None: MESH4D_VARIANT, else auto)."""
     threads: int | None = None
-    """Dr.Jit worker threads on the CPU (None: one per core)."""
+    """Dr.Jit worker threads on the CPU (None: one per core). With 1, a render's gradient is bitwise the
+    same on every run: with several, the threads' scatter-adds into the vertex gradient sum in a varying
+    order (``tests/benchmarks/render_determinism.py``)."""
     seed: int = 0
     """Base seed; every render call advances it, so runs are reproducible and frames decorrelated."""
 
@@ -61,6 +63,8 @@ class RenderConfig:
         for name in ("sppc", "sppi", "silhouette_sppc"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"render {name} must be >= 0, got {getattr(self, name)}")
+        if self.threads is not None and int(self.threads) < 1:
+            raise InputError(f"render threads must be >= 1 (or None: one per core), got {self.threads}")
 
 
 @dataclass
@@ -193,6 +197,7 @@ class Renderer:
             vertices = vertices[None]
         cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
         self._check(vertices)
+        backend.set_threads(self.config.threads)
         state = self._ensure(cameras)
         w, h = state.size
         out = np.empty((len(vertices), len(cameras), h, w, 4), np.float32)
@@ -227,6 +232,7 @@ class Renderer:
 
     def _backward(self, vertices: np.ndarray, cameras: Sequence[Camera], grad_rgb: np.ndarray | None,
                   grad_alpha: np.ndarray | None) -> np.ndarray:
+        backend.set_threads(self.config.threads)
         state = self._ensure(cameras)
         w, h = state.size
         grad = np.zeros_like(vertices, dtype=np.float32)

@@ -137,6 +137,23 @@ def test_refine_recovers_translated_frames(options):
     assert terms <= result.history[0].keys()  # the optional terms are really evaluated
 
 
+def test_deterministic_refinement_is_bitwise_reproducible():
+    """RefineConfig.deterministic: one render thread and torch's deterministic algorithms while refining
+    give the same vertices, bit for bit, on every run; torch's setting is restored afterwards."""
+    v, f, c = _sphere(2)
+    gt = np.stack([v, v + [0.06, 0.0, 0.0], v + [0.0, -0.06, 0.0]]).astype(np.float32)
+    cam = default_camera(48, 48)
+    from render.renderer import RenderConfig, Renderer
+
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
+    raw = np.repeat(v[None], 3, axis=0)
+    cfg = RefineConfig(iters=12, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, deterministic=True)
+    runs = [Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])]).vertices for _ in range(2)]
+    assert np.array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], raw)  # it did refine
+    assert not torch.are_deterministic_algorithms_enabled()
+
+
 def test_a_mesh_split_at_seams_is_refined_as_one_surface():
     """A file that stores every face with its own vertices (flat shading, UV seams: Fox.glb is 576 separate
     triangles) is welded for the graph, ARAP and the Laplacian: the graph gets the connected surface's
@@ -207,20 +224,33 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
         RefineConfig(escalate_iou=1.5)
     with pytest.raises(InputError, match="escalate_w_depth"):
         RefineConfig(escalate_w_depth=-0.5)
-    # a wider run that moves less than the first (rates x 0.01) is stopped at its trial check, not kept
+    # a wider run that moves less than the first (rates x 0.01) is stopped at its trial check, not kept;
+    # a second attempt with the next seed follows (escalate_attempts 2, the default), stopped there too
     calls.clear()
-    slow = Refiner(v, f, c, RefineConfig(**{**base, "escalate_lr_scale": 0.01, "lr": 0.003, "lr_rotation": 0.003},
-                                         escalate_iou=0.99, escalate_trial=0.4, escalate_trial_slack=0.0))
-    result = slow.refine(raw, [view], callback=lambda it, rec: calls.append(it))
-    first, second = result.stages
-    assert first["kept"] and not second["kept"] and second["stopped_at_trial"], result.stages
-    assert second["trial"]["steps"] == 12 and second["input_iou"] < first["input_iou"] and len(calls) == 30 + 12
+    records = []
+    slow_cfg = dict(**{**base, "escalate_lr_scale": 0.01, "lr": 0.003, "lr_rotation": 0.003}, escalate_iou=0.99,
+                    escalate_trial=0.4, escalate_trial_slack=0.0, seed=3)
+    slow = Refiner(v, f, c, RefineConfig(**slow_cfg))
+    result = slow.refine(raw, [view], callback=lambda it, rec: (calls.append(it), records.append(rec.get("stage", 0))))
+    first, *wider = result.stages
+    assert first["kept"] and len(wider) == 2 and [w["seed"] for w in wider] == [3, 4], result.stages
+    for second in wider:
+        assert not second["kept"] and second["stopped_at_trial"], result.stages
+        assert second["trial"]["steps"] == 12 and second["input_iou"] < first["input_iou"]
+    assert wider[0]["input_iou"] != wider[1]["input_iou"]  # another seed, another run
+    assert len(calls) == 30 + 12 + 12 and records == [0] * 30 + [1] * 12 + [2] * 12
     assert len(result.history) == 30 and result.stopped == "iterations"
+    once = Refiner(v, f, c, RefineConfig(**slow_cfg, escalate_attempts=1)).refine(raw, [view])
+    assert len(once.stages) == 2 and once.stages[1]["stopped_at_trial"]
+    with pytest.raises(InputError, match="escalate_attempts"):
+        RefineConfig(escalate_attempts=0)
     # within the slack (here 1: any IoU) of the first run: it runs to the end (and is judged there)
     lenient = Refiner(v, f, c, RefineConfig(**{**base, "escalate_lr_scale": 0.01, "lr": 0.003, "lr_rotation": 0.003},
                                             escalate_iou=0.99, escalate_trial=0.4, escalate_trial_slack=1.0))
-    second = lenient.refine(raw, [view]).stages[1]
+    stages = lenient.refine(raw, [view]).stages
+    second = stages[1]
     assert second["trial"]["steps"] == 12 and not second["stopped_at_trial"] and not second["kept"]
+    assert len(stages) == 2  # judged at its end: no further attempt
     with pytest.raises(InputError, match="escalate_trial"):
         RefineConfig(escalate_trial=1.5)
 

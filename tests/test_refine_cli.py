@@ -132,13 +132,16 @@ def test_fast_mode_and_reproducibility(tiny, tmp_path):
     assert result["mean_distance"] == 0
     with pytest.raises(Exception):
         compare([str(tmp_path / "a")])  # no refined result to compare with
-    # refinement is seeded too: two runs with the same seed agree, another seed differs
-    for name, seed in (("c", "0"), ("d", "0"), ("e", "5")):
+    # refinement is seeded and (by default, --deterministic) bitwise reproducible; another seed differs;
+    # --no-deterministic agrees to the last bits (its multithreaded gradient sums vary: ~1e-7 of 14)
+    for name, seed, extra in (("c", "0", []), ("d", "0", []), ("e", "5", []), ("f", "0", ["--no-deterministic"])):
         assert _run(args + ["--iters", "3", "--size", "32", "--nodes", "8", "--seed", seed,
-                            "--out", str(tmp_path / name)]) == 0
-    c, d, e = (load_npz(tmp_path / n / "refined.npz").vertices for n in "cde")
-    # the renderer's multithreaded gradient sums differ in the last bits between runs (measured ~1e-7 of 14)
-    assert np.abs(c - d).max() < 1e-5 * 14 and np.abs(c - e).max() > 1e-3
+                            "--out", str(tmp_path / name)] + extra) == 0
+    c, d, e, f = (load_npz(tmp_path / n / "refined.npz").vertices for n in "cdef")
+    assert np.array_equal(c, d) and np.abs(c - e).max() > 1e-3
+    assert np.abs(c - f).max() < 1e-5 * 14
+    report = json.loads((tmp_path / "f" / "report.json").read_text())
+    assert json.dumps(report).count('"deterministic": false') == 1  # the setting is reported
 
 
 def test_one_frame_video(tiny, tmp_path):

@@ -268,3 +268,33 @@ def test_every_vertex_gradient_of_a_tiny_mesh_matches_finite_differences_at_128p
     scale = np.abs(fd).max()
     assert np.abs(ad - fd).max() <= 0.05 * scale, (ad, fd)
     assert np.abs(ad - fd).mean() <= 0.015 * scale, (ad, fd)
+
+
+def test_one_render_thread_gives_bitwise_reproducible_gradients_and_the_count_is_restored_after():
+    """threads=1 makes the backward's scatter-adds run in one order: the same seeds give the same gradient
+    on every call, even after a render on all threads in between; a threads=None render restores the
+    count Dr.Jit started with."""
+    from render import backend
+
+    v, f, c = sphere(3, 0.3)
+    camera = default_camera(64, 64)
+
+    def gradient(threads):
+        x = torch.as_tensor(v[None] + 0.01).requires_grad_(True)
+        out = Renderer(f, c, RenderConfig(threads=threads)).render(x, [camera])
+        ((out.alpha ** 2).mean() + out.rgb.mean()).backward()
+        return x.grad.numpy().copy()
+
+    dr = backend.drjit()
+    default = backend._STATE["default_threads"]
+    first = gradient(1)
+    assert dr.thread_count() == 1
+    everywhere = gradient(None)
+    assert dr.thread_count() == default
+    assert np.allclose(everywhere, first, rtol=1e-4, atol=1e-6 * np.abs(first).max())  # the same gradient
+    for _ in range(3):
+        assert np.array_equal(gradient(1), first)
+    with pytest.raises(InputError, match="threads"):
+        RenderConfig(threads=0)
+    with pytest.raises(backend.BackendError, match="thread count"):
+        backend.set_threads(0)

@@ -25,17 +25,23 @@ def main() -> None:
     parser.add_argument("--cases", required=True, help="comma-separated case name parts (as mesh4d-benchmark)")
     parser.add_argument("--every", type=int, default=20, help="steps between probes")
     parser.add_argument("--iters", type=int, default=RefineConfig.iters, help="steps of the wider run")
+    parser.add_argument("--seeds", default="0", help="comma-separated RefineConfig seeds: one wider run per case and seed")
+    parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True,
+                        help="RefineConfig.deterministic (default on, as in the command)")
     parser.add_argument("--out", type=Path, help="write the probes as JSON")
     args = parser.parse_args()
     torch.set_flush_denormal(True)
-    cfg = RefineConfig(iters=args.iters)
-    wider = cfg.escalated()
+    if args.deterministic:  # as Refiner.refine does with RefineConfig.deterministic
+        torch.use_deterministic_algorithms(True, warn_only=True)
     out = {}
-    for name in args.cases.split(","):
+    for name, seed in [(n, int(s)) for n in args.cases.split(",") for s in args.seeds.split(",")]:
+        wider = RefineConfig(iters=args.iters, seed=seed, deterministic=args.deterministic).escalated()
         for case_name, build in B.cases(256, B.DEFAULT_ASSETS_DIR, only=[name]):
             case = build()
             raw = B.raw_method(case)
             gt = case.gt
+            if seed:
+                case_name = f"{case_name} seed {seed}"
             refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, wider)
             views = [View(default_camera(256, 256), case.video, case.masks)]
             trainable = np.arange(1, len(raw))

@@ -20,6 +20,8 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=200)
     parser.add_argument("--frames", type=int, default=12)
     parser.add_argument("--size", type=int, default=128)
+    parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True,
+                        help="RefineConfig.deterministic (default on, as in the command)")
     args = parser.parse_args()
 
     import numpy as np
@@ -39,7 +41,8 @@ def main() -> None:
     video, masks = clip.frames[:, 0] / 255.0, clip.masks[:, 0] / 255.0
     raw = MotionPredictor.from_checkpoint().predict_normalized(video, seq.vertices[0], seq.faces, seq.colors)
     t0 = time.perf_counter()
-    refiner = Refiner(seq.vertices[0], seq.faces, seq.colors, RefineConfig(iters=args.iters, size=args.size))
+    refiner = Refiner(seq.vertices[0], seq.faces, seq.colors, RefineConfig(iters=args.iters, size=args.size,
+                                                                         deterministic=args.deterministic))
     setup = time.perf_counter() - t0
     result = refiner.refine(raw, [View(default_camera(256, 256), video, masks)])
     total = time.perf_counter() - t0
@@ -47,7 +50,7 @@ def main() -> None:
     row = {"vertices": int(seq.vertices.shape[1]), "frames": args.frames, "size": args.size, "iters": args.iters,
            "setup_s": round(setup, 2), "refine_s": round(result.seconds, 1), "total_s": round(total, 1),
            "s_per_iter": round(result.seconds / max(1, len(result.history)), 3), "peak_rss_gb": round(peak, 2),
-           "stopped": result.stopped,
+           "stopped": result.stopped, "deterministic": args.deterministic,
            "escalation": [{"input_iou": round(st["input_iou"], 3), "kept": st["kept"]} for st in result.stages]}
     print(json.dumps(row))
 

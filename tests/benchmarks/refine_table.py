@@ -30,10 +30,13 @@ def _stages(info: dict | None) -> str:
     stages = (info or {}).get("stages") or []
     if len(stages) < 2:
         return f"{stages[0]['input_iou']:.3f}, none" if stages else "-"
-    if stages[1].get("stopped_at_trial"):
-        return f"{stages[0]['input_iou']:.3f} -> {stages[1]['input_iou']:.3f} at step {stages[1]['trial']['steps']}, stopped"
-    kept = "kept" if stages[1]["kept"] else "not kept"
-    return f"{stages[0]['input_iou']:.3f} -> {stages[1]['input_iou']:.3f}, {kept}"
+    parts = []
+    for stage in stages[1:]:  # one per attempt (RefineConfig.escalate_attempts)
+        if stage.get("stopped_at_trial"):
+            parts.append(f"{stage['input_iou']:.3f} at step {stage['trial']['steps']}, stopped")
+        else:
+            parts.append(f"{stage['input_iou']:.3f}, {'kept' if stage['kept'] else 'not kept'}")
+    return f"{stages[0]['input_iou']:.3f} -> " + "; ".join(parts)
 
 
 def table(rows: dict, base: str, method: str, static: dict | None) -> str:

@@ -2,9 +2,11 @@
 with a fresh renderer (so the same seeds) ``--repeats`` times, backpropagates the same loss, and prints
 whether the forward images and the vertex gradients are bitwise equal to the first repeat's.
 
-    python tests/benchmarks/render_determinism.py [--repeats 3]
+    python tests/benchmarks/render_determinism.py [--repeats 3] [--threads 1]
 
-A few seconds. Figures in docs/refinement.md ("One command, all 15 cases")."""
+With ``--threads 1`` (what ``RefineConfig.deterministic``, the default, uses) the gradients are equal too.
+
+A few seconds. Figures in docs/refinement.md ("Reproducible runs")."""
 
 import argparse
 
@@ -19,6 +21,7 @@ from render.renderer import RenderConfig, Renderer
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="Dr.Jit threads (default: one per core)")
     args = parser.parse_args()
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
     vertices = np.asarray(mesh.vertices, np.float32)
@@ -28,7 +31,7 @@ def main() -> int:
     results = []
     for _ in range(max(2, args.repeats)):
         x = torch.as_tensor(vertices[None] + 0.01).requires_grad_(True)
-        out = Renderer(faces, colors, RenderConfig()).render(x, [camera])
+        out = Renderer(faces, colors, RenderConfig(threads=args.threads)).render(x, [camera])
         ((out.alpha ** 2).mean() + out.rgb.mean()).backward()
         results.append((out.alpha.detach().numpy().copy(), x.grad.numpy().copy()))
     alpha0, grad0 = results[0]
