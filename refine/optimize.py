@@ -199,8 +199,8 @@ class RefineConfig:
     """``reconstruct`` (the mesh is the object in the video) or ``retarget`` (no image terms)."""
     seed: int = 0
     deterministic: bool = True
-    """Bitwise the same result for the same input and seed: the renderer on one Dr.Jit thread (several sum
-    the vertex gradients in a varying order) and torch's deterministic algorithms. Off: faster on two cores
+    """Bitwise the same result for the same input and seed (LLVM backend): the renderer on one Dr.Jit thread
+    (several sum the vertex gradients in a varying order) and torch's deterministic algorithms. Off: faster on two cores
     (the speed benchmark: 101 s against 124 s), and results vary in the last bits from run to run, which an
     escalation decision can amplify (docs/refinement.md, "Reproducible runs")."""
     variant: str | None = None
@@ -420,7 +420,8 @@ class Refiner:
         stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
                    "kept": True}]
         for attempt in range(cfg.escalate_attempts if iou < cfg.escalate_iou else 0):
-            # each attempt its own seed (mini-batch order, render samples): the wider run's basin can depend on it
+            # each attempt its own seed (the mini-batch order; the renderer's samples move on with its call
+            # counter): which basin the wider run lands in can depend on it
             wider = replace(cfg.escalated(), seed=cfg.seed + attempt)
 
             def tagged(it: int, record: dict, stage: int = len(stages)) -> None:
@@ -431,7 +432,7 @@ class Refiner:
             trial = {}
 
             def check(steps: int, frames: np.ndarray, trial: dict = trial) -> bool:
-                trial.update(steps=steps, input_iou=self._input_iou(frames, views, trainable))
+                trial.update(steps=steps, input_iou=self._input_iou(frames, views, trainable, seed=cfg.seed))
                 return trial["input_iou"] < iou - cfg.escalate_trial_slack  # far below the first run: stop
 
             probe = ({max(1, round(cfg.escalate_trial * wider.iters))}, check) if cfg.escalate_trial > 0 else None
@@ -479,11 +480,11 @@ class Refiner:
             return start, {"start": "static", **info}
         return raw, {"start": "raw"}
 
-    def _input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray) -> float:
+    def _input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray, seed: int | None = None) -> float:
         """:meth:`input_iou` of welded frames [T, W, 3]."""
-        return self.input_iou(self.weld.expand(vertices), views, frames)
+        return self.input_iou(self.weld.expand(vertices), views, frames, seed)
 
-    def input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray) -> float:
+    def input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray, seed: int | None = None) -> float:
         """Mean silhouette IoU (thresholds 0.5) of ``vertices`` [T, V, 3] against the views' masks over
         ``frames`` and every view, at ``METRIC_SIZE`` px on the longer side whatever the input or refinement
         size: what the refinement can judge without ground truth."""
@@ -493,7 +494,8 @@ class Refiner:
         for view in views:
             camera = scaled_camera(view.camera, METRIC_SIZE)
             for chunk in np.array_split(frames, max(1, len(frames) // 16)):
-                _, alpha = self.renderer.render_numpy(vertices[chunk], camera, spp=4, seed=self.config.seed)
+                _, alpha = self.renderer.render_numpy(vertices[chunk], camera, spp=4,
+                                                      seed=self.config.seed if seed is None else seed)
                 masks = _resize(view.masks[chunk], camera.width, camera.height)
                 ious += [silhouette_iou(alpha[i, 0], masks[i]) for i in range(len(chunk))]
         return float(np.mean(ious))

@@ -221,11 +221,12 @@ def _report_md(report: dict) -> str:
             lines.append(f"- attempt {k}"
                          + (f" (seed {stage['seed']})" if "seed" in stage else "") + ": "
                          + (f"stopped after {stage['trial']['steps']} steps (--escalate-trial) at "
-                            f"{stage['input_iou']:.3f}, far below the first run." if stage.get("stopped_at_trial") else
+                            f"{stage['input_iou']:.3f}, more than --escalate-trial-slack below the first run."
+                            if stage.get("stopped_at_trial") else
                             f"reached {stage['input_iou']:.3f}, "
                             + ("kept." if stage["kept"] else "not enough of a gain.")))
         if first["kept"]:
-            lines.append("The first run was kept.")
+            lines += ["", "The first run was kept."]
     elif stages:
         lines += ["", f"No escalation: the input-view IoU after refinement was {stages[0]['input_iou']:.3f}."]
     if report["refinement"].get("history_len"):
@@ -402,10 +403,11 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
             bars: dict = {}
 
             def step(it: int, record: dict) -> None:
-                stage = record.get("stage", 0)  # 1: the escalated run (RefineConfig.escalate_iou)
+                stage = record.get("stage", 0)  # 1, 2, ...: the escalation's attempts (RefineConfig.escalate_iou)
                 if stage not in bars:
-                    bars[stage] = iter(track(range(rcfg.iters), rcfg.iters,
-                                             "refining" if stage == 0 else "refining again, more reach"))
+                    label = ("refining" if stage == 0 else "refining again, more reach"
+                             + (f" (attempt {stage})" if stage > 1 else ""))
+                    bars[stage] = iter(track(range(rcfg.iters), rcfg.iters, label))
                 next(bars[stage], None)
 
             result = refiner.refine(raw, views, callback=step)

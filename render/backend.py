@@ -111,7 +111,8 @@ def mitsuba(variant: str | None = None, threads: int | None = None):
     Args:
         variant: ``"llvm_ad_rgb"``, ``"cuda_ad_rgb"``, ``"auto"`` or None. None reads ``MESH4D_VARIANT``
             and falls back to ``"auto"``: CUDA when a GPU is usable, LLVM otherwise.
-        threads: Dr.Jit worker threads for the LLVM backend (None: all cores).
+        threads: Dr.Jit worker threads for the LLVM backend (None: the count Dr.Jit started with, one per
+            core, restored if a renderer had set another; see :func:`set_threads`).
     """
     requested = variant or os.environ.get(VARIANT_ENV) or "auto"
     if requested not in SUPPORTED_VARIANTS + ("auto",):
@@ -151,7 +152,7 @@ def set_threads(threads: int | None) -> None:
     with (one per core). The count is global to the process, so a renderer that needs its own (one
     thread: bitwise-reproducible gradients) sets it before each render."""
     dr = _STATE.get("dr")
-    if dr is None or not _STATE["mi"].variant().startswith("llvm"):
+    if dr is None or not (_STATE["mi"].variant() or "").startswith("llvm"):
         return
     target = _STATE["default_threads"] if threads is None else int(threads)
     if target < 1:

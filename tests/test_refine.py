@@ -148,8 +148,14 @@ def test_deterministic_refinement_is_bitwise_reproducible():
     rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
     raw = np.repeat(v[None], 3, axis=0)
     cfg = RefineConfig(iters=12, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, deterministic=True)
-    runs = [Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])]).vertices for _ in range(2)]
+    from render import backend
+
+    seen = []  # while refining: torch's deterministic algorithms on, one render thread
+    watch = lambda it, rec: seen.append((torch.are_deterministic_algorithms_enabled(), backend.drjit().thread_count()))
+    runs = [Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])], callback=watch).vertices
+            for _ in range(2)]
     assert np.array_equal(runs[0], runs[1])
+    assert seen and set(seen) == {(True, 1)}
     assert not np.array_equal(runs[0], raw)  # it did refine
     assert not torch.are_deterministic_algorithms_enabled()
 

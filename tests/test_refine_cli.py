@@ -262,3 +262,22 @@ def test_ctrl_c_leaves_no_output(tiny, tmp_path, monkeypatch, capsys):
                "--decode-size", str(SIZE)])
     assert rc == 130 and "no output" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".out.*"))
+
+
+def test_report_lists_every_escalation_attempt():
+    """report.md names each attempt of the escalation (RefineConfig.escalate_attempts) and its outcome."""
+    from refine.pipeline import _report_md
+
+    first = {"keyframe_every": 0, "lr_scale": 1.0, "w_depth": 0.0, "input_iou": 0.62, "kept": False}
+    stopped = {"keyframe_every": 4, "lr_scale": 4.0, "w_depth": 0.0, "input_iou": 0.49, "kept": False, "seed": 0,
+               "trial": {"steps": 80, "input_iou": 0.49}, "stopped_at_trial": True}
+    kept = {**stopped, "input_iou": 0.76, "kept": True, "seed": 1, "trial": {"steps": 80, "input_iou": 0.66},
+            "stopped_at_trial": False}
+    report = {"inputs": {"mesh": "m.ply", "videos": ["v.mp4"]}, "frames": 36, "vertices": 100, "fps": 30.0,
+              "refine": {"iters": 200}, "metrics": {}, "timings": {}, "refinement": {"stages": [first, stopped, kept]}}
+    text = _report_md(report)
+    assert "was tried 2 time(s)" in text
+    assert "- attempt 1 (seed 0): stopped after 80 steps" in text and "- attempt 2 (seed 1): reached 0.760, kept." in text
+    assert "The first run was kept." not in text
+    report["refinement"]["stages"] = [{**first, "kept": True}, stopped]
+    assert "The first run was kept." in _report_md(report)

@@ -287,10 +287,14 @@ def test_one_render_thread_gives_bitwise_reproducible_gradients_and_the_count_is
 
     dr = backend.drjit()
     default = backend._STATE["default_threads"]
+    one = Renderer(f, c, RenderConfig(threads=1))  # built first: its renders must set the count themselves
     first = gradient(1)
     assert dr.thread_count() == 1
     everywhere = gradient(None)
     assert dr.thread_count() == default
+    one.render_numpy(v, camera)
+    assert dr.thread_count() == 1  # set again by the render, after another renderer restored the default
+    backend.set_threads(None)
     assert np.allclose(everywhere, first, rtol=1e-4, atol=1e-6 * np.abs(first).max())  # the same gradient
     for _ in range(3):
         assert np.array_equal(gradient(1), first)
