@@ -53,7 +53,7 @@ METRIC_SIZE = 256
 
 
 @contextlib.contextmanager
-def _deterministic_torch(on: bool):
+def deterministic_torch(on: bool):
     """torch's deterministic algorithms while refining (with two CPU threads, ``index_add`` and the
     backward of indexing, in the graph fit and the losses, sum in a varying order); the previous setting
     afterwards."""
@@ -397,7 +397,7 @@ class Refiner:
             raise InputError(f"raw frames must have shape [T, {len(self.rest)}, 3], got {raw.shape}")
         if not np.isfinite(raw).all():
             raise InputError("raw frames contain NaN or infinite values")
-        with _deterministic_torch(self.config.deterministic):
+        with deterministic_torch(self.config.deterministic):
             result = self._refine(self.weld.reduce(raw), views, callback)
         result.vertices = self.weld.expand(result.vertices)
         return result

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from refine import benchmark as B
-from refine.optimize import RefineConfig, Refiner, View
+from refine.optimize import RefineConfig, Refiner, View, deterministic_torch
 from render.camera import default_camera
 
 
@@ -31,8 +31,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write the probes as JSON")
     args = parser.parse_args()
     torch.set_flush_denormal(True)
-    if args.deterministic:  # as Refiner.refine does with RefineConfig.deterministic
-        torch.use_deterministic_algorithms(True, warn_only=True)
+    with deterministic_torch(args.deterministic):  # as Refiner.refine does (this script calls _optimize)
+        trace(args)
+
+
+def trace(args) -> None:
     out = {}
     for name, seed in [(n, int(s)) for n in args.cases.split(",") for s in args.seeds.split(",")]:
         wider = RefineConfig(iters=args.iters, seed=seed, deterministic=args.deterministic).escalated()
