@@ -165,6 +165,8 @@ METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "refined_depth10": refine_method({"w_depth": 10.0}),
     "refined_depth1": refine_method({"w_depth": 1.0}),
     "refined_depth10_start": refine_method({"w_depth": 10.0, "depth_reference": "start"}),
+    "refined_crease20": refine_method({"crease": 20.0}),
+    "refined_crease10_both": refine_method({"crease": 10.0, "escalate_crease": -1.0}),
     "refined_euclidean": _variant({"geodesic": False}),
     "refined_raw_anchor": _variant({"anchor": "raw"}),
     "refined_lr_x2": _variant({"lr": 0.005, "lr_rotation": 0.025}),

@@ -5,6 +5,8 @@ nodes in *geodesic* distance (Dijkstra along mesh edges), with Gaussian weights 
 what lets the refinement pull stuck parts apart (DESIGN.md, "vertex sticking"): two legs that touch in the
 rest pose are close in space but far apart along the surface, so no node drives both, and each can
 follow its own silhouette. Euclidean weights (``geodesic=False``, kept for the measurement) tie them.
+Where a mesh fuses the touching parts (marching cubes of touching limbs, as the benchmark's sticking assets
+are), the surface path is short too; ``crease`` lengthens it across the concave valley along the contact.
 
 Per frame t every node k has a rotation R_k(t) (axis-angle) and a translation t_k(t), applied about the
 node's position in the raw (feed-forward) frame:
@@ -38,10 +40,34 @@ def farthest_points(points: np.ndarray, count: int, start: int = 0) -> np.ndarra
     return chosen
 
 
-def edge_graph(vertices: np.ndarray, faces: np.ndarray):
-    """Sparse symmetric matrix of mesh edge lengths."""
+def vertex_concavity(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per vertex, the largest angle (radians) between the normals of two adjacent faces that meet in a
+    concave (valley) edge at the vertex; 0 where every incident edge is convex or flat. Parts fused
+    where they touch (an arm meshed against the torso) meet in such a valley."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+    out = np.zeros(len(vertices))
+    if len(mesh.face_adjacency) == 0:
+        return out
+    angle = np.nan_to_num(np.asarray(mesh.face_adjacency_angles, np.float64))
+    angle = np.where(mesh.face_adjacency_convex, 0.0, angle)
+    edges = mesh.face_adjacency_edges
+    np.maximum.at(out, edges[:, 0], angle)
+    np.maximum.at(out, edges[:, 1], angle)
+    return out
+
+
+def edge_graph(vertices: np.ndarray, faces: np.ndarray, crease: float = 0.0):
+    """Sparse symmetric matrix of mesh edge lengths; with ``crease`` > 0 each edge is lengthened by the
+    factor 1 + crease * c, c the larger :func:`vertex_concavity` of its ends, so that a path across a
+    valley between fused parts is long (part boundaries lie along concave creases, the "minima rule" of
+    mesh segmentation)."""
     e = mesh_edges(faces)
     length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1) + 1e-12
+    if crease > 0:
+        c = vertex_concavity(vertices, faces)
+        length = length * (1.0 + crease * np.maximum(c[e[:, 0]], c[e[:, 1]]))
     n = len(vertices)
     return coo_matrix((np.concatenate([length, length]), (np.concatenate([e[:, 0], e[:, 1]]),
                                                            np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n)).tocsr()
@@ -60,14 +86,19 @@ class GraphWeights:
 
 
 def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256, k: int = 4,
-                  geodesic: bool = True, chunk: int = 32) -> GraphWeights:
+                  geodesic: bool = True, chunk: int = 32, crease: float = 0.0) -> GraphWeights:
     """Nodes and vertex weights. A vertex with no node within the geodesic search radius (a thin or
-    separate part) gets a node of its own, so every connected component is driven by its own nodes."""
+    separate part) gets a node of its own, so every connected component is driven by its own nodes.
+    ``crease``: geodesic distances lengthened across concave creases (:func:`edge_graph`), so that parts
+    fused where they touch take their weights from their own nodes; the nodes stay the same farthest-point
+    samples, and the search radius is unbounded (the spacing does not bound creased distances)."""
     vertices = np.asarray(vertices, np.float64)
     nodes = list(farthest_points(vertices, num_nodes))
     # node spacing: the largest distance from a vertex to its nearest node
     spacing = max(float(cKDTree(vertices[nodes]).query(vertices)[0].max()), 1e-6)
-    radius = 3.0 * spacing
+    # the search radius bounds the Dijkstra runs; across creases distances are longer than the spacing says,
+    # so there it is unbounded (the farthest-point nodes stay the same; every vertex takes its k nearest)
+    radius = 3.0 * spacing if crease <= 0 else np.inf
     sigma = spacing
     n = len(vertices)
     best_d = np.full((n, k), np.inf)
@@ -86,7 +117,7 @@ def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256,
         best_d = np.take_along_axis(all_d, order, 1)
         best_i = np.take_along_axis(all_i, order, 1)
 
-    graph = edge_graph(vertices, faces) if geodesic else None
+    graph = edge_graph(vertices, faces, crease) if geodesic else None
     for start in range(0, len(nodes), chunk):
         add(nodes[start:start + chunk], start)
     while True:
@@ -96,7 +127,10 @@ def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256,
         new = int(uncovered[0])
         nodes.append(new)
         add([new], len(nodes) - 1)
-    w = np.where(np.isfinite(best_d), np.exp(-best_d ** 2 / (2 * sigma ** 2)), 0.0)
+    # unbounded (crease), all k nodes may lie far: subtracting the nearest one's squared distance keeps the
+    # exponentials from underflowing and leaves the normalised weights as they are
+    near = best_d[:, :1] ** 2 if crease > 0 else 0.0
+    w = np.where(np.isfinite(best_d), np.exp(-(best_d ** 2 - near) / (2 * sigma ** 2)), 0.0)
     w = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
     return GraphWeights(np.asarray(nodes, np.int64), best_i, w.astype(np.float32), spacing)
 

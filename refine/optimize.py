@@ -41,7 +41,7 @@ from render.camera import Camera
 from render.errors import InputError
 from render.io.mesh import weld
 
-from .graph import DeformationGraph, graph_weights
+from .graph import DeformationGraph, GraphWeights, graph_weights
 from .vector_adam import VectorAdam
 
 
@@ -84,6 +84,11 @@ class RefineConfig:
     """Nodes driving each vertex."""
     geodesic: bool = True
     """Geodesic (surface) node weights; False: Euclidean (ties parts that touch at rest)."""
+    crease: float = 0.0
+    """Geodesic distances of the first run's graph lengthened across concave creases by the factor
+    1 + crease * (the valley's dihedral angle, radians), so that a part meshed together with another where
+    they touch (an arm fused to the torso) takes its weights from its own nodes (refine.graph.edge_graph);
+    0: plain surface distance (docs/refinement.md, "Parts fused where they touch")."""
     residuals: bool = True
     """Per-vertex residuals on top of the graph."""
     keyframe_every: int = 0
@@ -185,6 +190,9 @@ class RefineConfig:
     escalate_w_depth: float = 0.0
     """Depth-term weight of the escalated refinement (-1: the same as ``w_depth``; default 0: the wider run
     may move in depth, which a wing flap seen from the front needs; docs/refinement.md)."""
+    escalate_crease: float = 0.0
+    """``crease`` of the escalated refinement (-1: the same as ``crease``; default 0: plain surface distance,
+    docs/refinement.md, "Parts fused where they touch")."""
     curriculum: float = 0.3
     """Fraction of the iterations over which frames are unlocked in order (0: all from the start)."""
     check_every: int = 10
@@ -233,6 +241,11 @@ class RefineConfig:
             raise InputError(f"escalate_w_depth must be -1 (as w_depth) or finite and >= 0, got {self.escalate_w_depth}")
         if not 1 <= self.escalate_attempts <= 10:
             raise InputError(f"escalate_attempts must lie in [1, 10], got {self.escalate_attempts}")
+        if not (math.isfinite(self.crease) and 0 <= self.crease <= 1000):
+            raise InputError(f"crease must lie in [0, 1000], got {self.crease}")
+        escalate_crease_ok = math.isfinite(self.escalate_crease) and 0 <= self.escalate_crease <= 1000
+        if not (self.escalate_crease == -1 or escalate_crease_ok):
+            raise InputError(f"escalate_crease must be -1 (as crease) or in [0, 1000], got {self.escalate_crease}")
         if not -1 <= self.regularized_frames <= 100_000:
             raise InputError(f"regularized_frames must be -1 (auto) or in [0, 100000], got {self.regularized_frames}")
         if self.mode not in ("reconstruct", "retarget"):
@@ -272,10 +285,11 @@ class RefineConfig:
 
     def escalated(self) -> "RefineConfig":
         """The escalated (wider) run's settings: keyframed node corrections, learning rates scaled, its own
-        depth-term weight, and no further escalation."""
+        depth-term weight and crease factor, and no further escalation."""
         return replace(self, keyframe_every=self.escalate_keyframe_every, lr=self.lr * self.escalate_lr_scale,
                        lr_rotation=self.lr_rotation * self.escalate_lr_scale, escalate_iou=0.0,
-                       w_depth=self.w_depth if self.escalate_w_depth < 0 else self.escalate_w_depth)
+                       w_depth=self.w_depth if self.escalate_w_depth < 0 else self.escalate_w_depth,
+                       crease=self.crease if self.escalate_crease < 0 else self.escalate_crease)
 
     @property
     def blur_sigmas(self) -> list[float]:
@@ -341,11 +355,20 @@ class Refiner:
         self._index = None if self.weld.identity else torch.as_tensor(self.weld.index)
         self.arap = ARAPLoss(self._rest, self.weld.faces, robust=self.config.arap_robust)
         self.laplacian = uniform_laplacian(self.weld.faces, len(self._rest))
-        self.weights = graph_weights(self._rest, self.weld.faces, self.config.nodes, self.config.node_neighbors,
-                                     geodesic=self.config.geodesic)
+        self._graphs: dict[float, GraphWeights] = {}
+        self.weights = self.graph_weights(self.config.crease)
         self._renderer = None
         self._perceptual = None
         self._sigmas = self.config.blur_sigmas
+
+    def graph_weights(self, crease: float) -> GraphWeights:
+        """The deformation graph's nodes and weights on the welded rest mesh for a ``crease`` value (the first
+        and the escalated run may differ; built once each)."""
+        if crease not in self._graphs:
+            self._graphs[crease] = graph_weights(self._rest, self.weld.faces, self.config.nodes,
+                                                 self.config.node_neighbors, geodesic=self.config.geodesic,
+                                                 crease=crease)
+        return self._graphs[crease]
 
     @property
     def renderer(self):
@@ -417,8 +440,8 @@ class Refiner:
             result.start, result.seconds = start_info, time.perf_counter() - start  # with the start's judgement
             return result
         iou = self._input_iou(result.vertices, views, trainable)
-        stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "input_iou": iou,
-                   "kept": True}]
+        stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "crease": cfg.crease,
+                   "input_iou": iou, "kept": True}]
         for attempt in range(cfg.escalate_attempts if iou < cfg.escalate_iou else 0):
             # each attempt its own seed (the mini-batch order; the renderer's samples move on with its call
             # counter): which basin the wider run lands in can depend on it
@@ -445,8 +468,8 @@ class Refiner:
             iou2 = trial["input_iou"] if stopped_early else self._input_iou(second.vertices, views, trainable)
             keep = not stopped_early and iou2 >= iou + cfg.escalate_margin
             stages.append({"keyframe_every": wider.keyframe_every, "lr_scale": cfg.escalate_lr_scale,
-                           "w_depth": wider.w_depth, "input_iou": iou2, "kept": keep, "seed": wider.seed,
-                           **({"trial": trial} if trial else {}), "stopped_at_trial": stopped_early})
+                           "w_depth": wider.w_depth, "crease": wider.crease, "input_iou": iou2, "kept": keep,
+                           "seed": wider.seed, **({"trial": trial} if trial else {}), "stopped_at_trial": stopped_early})
             if keep:
                 stages[0]["kept"] = False
                 second.history = result.history + second.history
@@ -511,8 +534,8 @@ class Refiner:
         num_frames = len(raw)
         torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)
-        model = DeformationGraph(self.weights, num_frames, len(self._rest), cfg.residuals, cfg.anchor, self._rest, raw,
-                                 cfg.keyframe_every)
+        model = DeformationGraph(self.graph_weights(cfg.crease), num_frames, len(self._rest), cfg.residuals, cfg.anchor,
+                                 self._rest, raw, cfg.keyframe_every)
         raw_t = torch.as_tensor(raw)
         depth_ref = raw_t
         if cfg.w_depth > 0 and cfg.depth_reference == "start":

@@ -8,7 +8,8 @@ import torch
 import trimesh
 
 from refine.align import Similarity, align_to_frame0, frame0_iou
-from refine.graph import DeformationGraph, farthest_points, fit_node_transforms, graph_weights, keyframe_basis
+from refine.graph import (DeformationGraph, farthest_points, fit_node_transforms, graph_weights, keyframe_basis,
+                          vertex_concavity)
 from refine.optimize import RefineConfig, Refiner, View
 from feedforward.metrics import edge_length_distortion
 from render.camera import default_camera
@@ -54,6 +55,51 @@ def test_geodesic_weights_keep_touching_parts_apart():
     cross_euc = ((side(euc) != vertex_side) * euc.weights).sum()
     assert cross_geo == 0  # no node drives vertices on the other part
     assert cross_euc > 1.0  # Euclidean weights tie the parts together
+
+
+def _valley(n=9):
+    """An open grid z = |x| over [-0.5, 0.5]^2 with normals up: a valley (concave crease) along x = 0."""
+    x, y = np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.5, 0.5, n))
+    v = np.stack([x.ravel(), y.ravel(), np.abs(x).ravel()], 1)
+    i = np.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return v, f
+
+
+def test_vertex_concavity_marks_valleys_and_not_convex_surfaces():
+    v, f, _ = _sphere(2)
+    assert np.abs(vertex_concavity(v, f)).max() < 1e-6  # convex everywhere
+    v, f = _valley()
+    assert trimesh.Trimesh(v, f, process=False).face_normals[:, 2].min() > 0  # normals up: a valley
+    c = vertex_concavity(v, f)
+    on_crease = np.isclose(v[:, 0], 0)
+    assert np.allclose(c[on_crease], np.pi / 2, atol=1e-6)  # the normals of the two slopes are 90 degrees apart
+    assert np.abs(c[~on_crease & (np.abs(v[:, 0]) > 0.2)]).max() < 1e-6  # flat slopes
+    flipped = vertex_concavity(v, f[:, ::-1])  # the same surface seen from below is a ridge: convex
+    assert np.abs(flipped).max() < 1e-6
+
+
+def test_crease_weights_separate_parts_fused_where_they_touch():
+    """The benchmark's arms-against-torso family is meshed as one surface, arms fused to the torso along
+    their length; geodesic weights alone then tie them (half the weight of an arm vertex comes from torso
+    nodes), crease-lengthened distances do not."""
+    from feedforward.data.procedural import AssetConfig, generate
+
+    asset = generate(AssetConfig(32, "arms_against_torso", "swing", 2))
+    v, f, stuck = asset.sequence.vertices[0], asset.sequence.faces, asset.stuck
+
+    def cross(w):  # mean weight an arm vertex gets from nodes off the arms
+        return float((w.weights * (stuck[w.nodes][w.neighbors] != stuck[:, None])).sum(1)[stuck].mean())
+
+    plain, creased = graph_weights(v, f, 32, 4), graph_weights(v, f, 32, 4, crease=10.0)
+    assert np.allclose(creased.weights.sum(1), 1, atol=1e-5)
+    assert cross(plain) > 0.4
+    assert cross(creased) < 0.5 * cross(plain)
+    # a convex surface has no crease: the same graph
+    s, sf, _ = _sphere(2)
+    a, b = graph_weights(s, sf, 12, 4), graph_weights(s, sf, 12, 4, crease=10.0)
+    assert np.array_equal(a.nodes, b.nodes) and np.allclose(a.weights, b.weights)
 
 
 def test_graph_identity_and_rigid_fit():
@@ -212,11 +258,14 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
     base = dict(iters=30, size=48, frames_per_iter=1, nodes=16, curriculum=0, lr=0.001, lr_rotation=0.001,
                 w_perceptual=0.0, w_acceleration=0.0, escalate_keyframe_every=2, escalate_lr_scale=8.0)
     calls = []
-    # a depth term in the first run only (escalate_w_depth 0): the wider run is free to move in depth
-    refiner = Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.97, w_depth=0.01, escalate_w_depth=0.0))
+    # a depth term and crease-lengthened distances in the first run only (escalate_w_depth and escalate_crease
+    # 0, the defaults): the wider run is free to move in depth and has the plain graph
+    refiner = Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.97, w_depth=0.01, escalate_w_depth=0.0, crease=5.0))
     result = refiner.refine(raw, [view], callback=lambda it, rec: calls.append(it))
     assert [s["kept"] for s in result.stages] == [False, True], result.stages
     assert [s["w_depth"] for s in result.stages] == [0.01, 0.0]
+    assert [s["crease"] for s in result.stages] == [5.0, 0.0] and sorted(refiner._graphs) == [0.0, 5.0]
+    assert RefineConfig(crease=5.0, escalate_crease=-1).escalated().crease == 5.0
     assert ["depth" in r for r in result.history] == [True] * 30 + [False] * 30
     assert result.stages[1]["input_iou"] > result.stages[0]["input_iou"]
     assert result.stages[1]["keyframe_every"] == 2 and len(result.history) == len(calls) == 60
@@ -230,6 +279,8 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
         RefineConfig(escalate_iou=1.5)
     with pytest.raises(InputError, match="escalate_w_depth"):
         RefineConfig(escalate_w_depth=-0.5)
+    with pytest.raises(InputError, match="escalate_crease"):
+        RefineConfig(escalate_crease=-0.5)
     # a wider run that moves less than the first (rates x 0.01) is stopped at its trial check, not kept;
     # a second attempt with the next seed follows (escalate_attempts 2, the default), stopped there too
     calls.clear()
@@ -369,6 +420,9 @@ def test_refine_config_and_input_errors():
         RefineConfig(optimizer="sgd")
     with pytest.raises(InputError):
         RefineConfig(keyframe_every=-1)
+    for crease in (-1.0, float("nan"), 1e4):
+        with pytest.raises(InputError):
+            RefineConfig(crease=crease)
     refiner = Refiner(v, f, c, RefineConfig(iters=2))
     with pytest.raises(InputError):
         refiner.refine(np.zeros((2, 5, 3)), [])
