@@ -50,6 +50,8 @@ def vertex_concavity(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     out = np.zeros(len(vertices))
     if len(mesh.face_adjacency) == 0:
         return out
+    if not mesh.is_winding_consistent:  # a flipped face would read as a crease along its edges
+        trimesh.repair.fix_winding(mesh)
     angle = np.nan_to_num(np.asarray(mesh.face_adjacency_angles, np.float64))
     angle = np.where(mesh.face_adjacency_convex, 0.0, angle)
     edges = mesh.face_adjacency_edges
@@ -91,14 +93,16 @@ def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256,
     separate part) gets a node of its own, so every connected component is driven by its own nodes.
     ``crease``: geodesic distances lengthened across concave creases (:func:`edge_graph`), so that parts
     fused where they touch take their weights from their own nodes; the nodes stay the same farthest-point
-    samples, and the search radius is unbounded (the spacing does not bound creased distances)."""
+    samples, and the search radius is unbounded (the spacing does not bound creased distances), so even a
+    tiny ``crease`` is not quite the plain graph. Euclidean weights (``geodesic=False``) ignore it."""
     vertices = np.asarray(vertices, np.float64)
     nodes = list(farthest_points(vertices, num_nodes))
     # node spacing: the largest distance from a vertex to its nearest node
     spacing = max(float(cKDTree(vertices[nodes]).query(vertices)[0].max()), 1e-6)
     # the search radius bounds the Dijkstra runs; across creases distances are longer than the spacing says,
     # so there it is unbounded (the farthest-point nodes stay the same; every vertex takes its k nearest)
-    radius = 3.0 * spacing if crease <= 0 else np.inf
+    unbounded = geodesic and crease > 0
+    radius = np.inf if unbounded else 3.0 * spacing
     sigma = spacing
     n = len(vertices)
     best_d = np.full((n, k), np.inf)
@@ -129,7 +133,7 @@ def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256,
         add([new], len(nodes) - 1)
     # unbounded (crease), all k nodes may lie far: subtracting the nearest one's squared distance keeps the
     # exponentials from underflowing and leaves the normalised weights as they are
-    near = best_d[:, :1] ** 2 if crease > 0 else 0.0
+    near = best_d[:, :1] ** 2 if unbounded else 0.0
     w = np.where(np.isfinite(best_d), np.exp(-(best_d ** 2 - near) / (2 * sigma ** 2)), 0.0)
     w = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
     return GraphWeights(np.asarray(nodes, np.int64), best_i, w.astype(np.float32), spacing)

@@ -78,6 +78,10 @@ def test_vertex_concavity_marks_valleys_and_not_convex_surfaces():
     assert np.abs(c[~on_crease & (np.abs(v[:, 0]) > 0.2)]).max() < 1e-6  # flat slopes
     flipped = vertex_concavity(v, f[:, ::-1])  # the same surface seen from below is a ridge: convex
     assert np.abs(flipped).max() < 1e-6
+    box = trimesh.creation.box().subdivide()
+    faces = np.array(box.faces)
+    faces[3] = faces[3][::-1]  # one face wound the other way is no crease
+    assert np.abs(vertex_concavity(box.vertices, faces)).max() < 1e-6
 
 
 def test_crease_weights_separate_parts_fused_where_they_touch():
@@ -261,7 +265,11 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
     # a depth term and crease-lengthened distances in the first run only (escalate_w_depth and escalate_crease
     # 0, the defaults): the wider run is free to move in depth and has the plain graph
     refiner = Refiner(v, f, c, RefineConfig(**base, escalate_iou=0.97, w_depth=0.01, escalate_w_depth=0.0, crease=5.0))
+    asked = []  # the crease each run's graph is built for
+    build = refiner.graph_weights
+    refiner.graph_weights = lambda crease: (asked.append(crease), build(crease))[1]
     result = refiner.refine(raw, [view], callback=lambda it, rec: calls.append(it))
+    assert asked == [5.0, 0.0]
     assert [s["kept"] for s in result.stages] == [False, True], result.stages
     assert [s["w_depth"] for s in result.stages] == [0.01, 0.0]
     assert [s["crease"] for s in result.stages] == [5.0, 0.0] and sorted(refiner._graphs) == [0.0, 5.0]
