@@ -43,7 +43,9 @@ def farthest_points(points: np.ndarray, count: int, start: int = 0) -> np.ndarra
 def vertex_concavity(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per vertex, the largest angle (radians) between the normals of two adjacent faces that meet in a
     concave (valley) edge at the vertex; 0 where every incident edge is convex or flat. Parts fused
-    where they touch (an arm meshed against the torso) meet in such a valley."""
+    where they touch (an arm meshed against the torso) meet in such a valley.
+
+    Shape: vertices [V, 3], faces [F, 3] -> [V]."""
     import trimesh
 
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)

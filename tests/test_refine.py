@@ -78,6 +78,23 @@ def test_vertex_concavity_marks_valleys_and_not_convex_surfaces():
     assert np.abs(c[~on_crease & (np.abs(v[:, 0]) > 0.2)]).max() < 1e-6  # flat slopes
     flipped = vertex_concavity(v, f[:, ::-1])  # the same surface seen from below is a ridge: convex
     assert np.abs(flipped).max() < 1e-6
+    # against a naive loop over face pairs on a bumpy sphere (valleys between the bumps)
+    m = trimesh.creation.icosphere(subdivisions=2)
+    bumpy = m.vertices * (1 + 0.15 * np.random.default_rng(4).uniform(-1, 1, (len(m.vertices), 1)))
+    expected = np.zeros(len(bumpy))
+    faces = np.asarray(m.faces)
+    for a in range(len(faces)):
+        for b in range(a + 1, len(faces)):
+            shared = np.intersect1d(faces[a], faces[b])
+            if len(shared) != 2:
+                continue
+            n1, n2 = (np.cross(*(bumpy[f[1:]] - bumpy[f[0]])) for f in (faces[a], faces[b]))
+            n1, n2 = n1 / np.linalg.norm(n1), n2 / np.linalg.norm(n2)
+            opposite = np.setdiff1d(faces[b], shared)[0]
+            if (bumpy[opposite] - bumpy[shared[0]]) @ n1 > 1e-12:  # face b rises above face a's plane: a valley
+                expected[shared] = np.maximum(expected[shared], np.arccos(np.clip(n1 @ n2, -1, 1)))
+    assert (expected > 0.1).sum() > 20
+    assert np.allclose(vertex_concavity(bumpy, faces), expected, atol=1e-6)
     box = trimesh.creation.box().subdivide()
     faces = np.array(box.faces)
     faces[3] = faces[3][::-1]  # one face wound the other way is no crease
