@@ -1,22 +1,26 @@
-"""What the refinement could reach with more than it is given: oracle runs on benchmark cases that split a
-failure into what the representation cannot hold, what the objective pulls away from, and what the one
-input view does not show (docs/refinement.md, "Oracle runs").
+"""Oracle runs on benchmark cases: the refinement's start, objective and input given more than the product
+has, one at a time, to split a failure into what the graph's start misses, where the objective takes a
+start near the truth, and what the one input view hides (docs/refinement.md, "Oracle runs").
 
     .venv/bin/python tests/benchmarks/oracle_bounds.py --cases arms_against,legs_together,torus-wave \
-        [--modes fit,truth_start,views4] [--overrides '{"nodes": 128}'] [--out out/oracle.json]
+        [--modes fit,truth_start,views4] [--overrides '{"nodes": 128}'] [--out out/oracle.json [--append]]
 
 Modes (each with the benchmark's protocol otherwise: front view at 256 px, metrics of refine.benchmark):
 
-- ``input``: the default refinement from the raw frames (the benchmark's ``refined``), for comparison;
-- ``fit``: no optimisation; the deformation graph's start (node-wise rigid fits, as the refinement starts
-  with) fitted to the ground-truth frames: the best the graph holds before any loss is seen;
-- ``truth_start``: the refinement started from the ground-truth frames instead of the raw ones: where its
-  objective (the input view plus the regularisers) pulls the truth;
+- ``input``: the refinement from the raw frames (the benchmark's ``refined`` with the overrides);
+- ``fit``: no optimisation. The graph's rigid start (with ``anchor="rest"``, node-wise rigid fits blended
+  by the graph weights, as the refinement starts) fitted to the ground-truth frames. Not the best the
+  graph could hold (the per-vertex residuals could hold anything): an upper bound on that error;
+- ``truth_start``: the refinement given the ground-truth frames in place of the raw ones. It starts from
+  the ``fit`` row, and the terms measured from the given frames (the Laplacian of the correction, the
+  prior, the depth term) then measure from the truth: where the objective takes a start near the truth;
 - ``views4``: the refinement from the raw frames with the ground truth rendered from the three other
-  orthogonal views added as input views (their IoU is then no longer "unseen"; it is printed as
-  ``iou_other``): what the single view hides.
+  orthogonal views added as input views (float renders, not quantised to 8 bits as the input clip is;
+  the escalation then judges the mean IoU over all four views). Their IoU is printed as ``iou_other``,
+  not ``iou_unseen``: what the single view hides.
 
-About 2 min per case for ``input`` and ``truth_start``, 8-9 min for ``views4``, seconds for ``fit``.
+``--out`` rewrites the file on each run unless ``--append``. About 2 min per case for ``input`` and
+``truth_start``, 6-9 min for ``views4``, seconds for ``fit``.
 """
 
 import argparse
@@ -38,17 +42,22 @@ MODES = ("input", "fit", "truth_start", "views4")
 
 
 def graph_fit(refiner: Refiner, frames: np.ndarray) -> np.ndarray:
-    """The refinement's starting deformation (anchor ``rest``: node-wise rigid fits) for ``frames`` [T, V, 3]
-    of the file's vertices, expanded back to them; frame 0 stays the reference mesh."""
+    """The refinement's starting deformation (``anchor="rest"``: node-wise rigid fits, no correction yet) for
+    ``frames`` of the file's vertices, expanded back to them; frame 0 stays the reference mesh unless
+    ``refine_frame0``. Shape: [T, V, 3] -> [T, V, 3]."""
     cfg = refiner.config
+    if cfg.anchor != "rest":
+        raise ValueError(f"fit needs anchor='rest' (with {cfg.anchor!r} the start is the given frames themselves)")
     welded = refiner.weld.reduce(frames.astype(np.float32))
     model = DeformationGraph(refiner.graph_weights(cfg.crease), len(welded), len(refiner._rest), cfg.residuals,
                              cfg.anchor, refiner._rest, welded, cfg.keyframe_every)
-    fitted = Refiner._frames(model, welded, np.arange(1, len(welded)))
+    fitted = Refiner._frames(model, welded, np.arange(0 if cfg.refine_frame0 else 1, len(welded)))
     return refiner.weld.expand(fitted)
 
 
 def run(case: B.BenchmarkCase, mode: str, overrides: dict) -> tuple[np.ndarray, list]:
+    """One oracle run (see the module docstring): the predicted frames [T, V, 3] and, per refinement
+    stage, (input-view IoU, kept)."""
     gt = case.gt
     refiner = Refiner(gt.vertices[0], gt.faces, gt.colors, RefineConfig(**overrides))
     if mode == "fit":
@@ -56,10 +65,11 @@ def run(case: B.BenchmarkCase, mode: str, overrides: dict) -> tuple[np.ndarray, 
     size = case.video.shape[1]
     cameras = orthogonal_views(default_camera(size, size))
     views = [View(cameras[0], case.video, case.masks)]
-    start = np.asarray(B.raw_method(case), np.float32)
     if mode == "truth_start":
         start = gt.vertices.astype(np.float32)
-    elif mode == "views4":
+    else:
+        start = np.asarray(B.raw_method(case), np.float32)
+    if mode == "views4":
         renderer = Renderer(gt.faces, gt.colors, RenderConfig(spp=4))
         for camera in cameras[1:]:
             rgb, alpha = renderer.render_numpy(gt.vertices, camera)
@@ -74,14 +84,17 @@ def main() -> None:
     parser.add_argument("--modes", default="fit,truth_start,views4", help=f"comma-separated, from {', '.join(MODES)}")
     parser.add_argument("--overrides", default="{}", help="RefineConfig overrides as JSON")
     parser.add_argument("--out", type=Path, help="write the rows as JSON")
+    parser.add_argument("--append", action="store_true", help="add the rows to those already in --out")
     args = parser.parse_args()
     modes = args.modes.split(",")
     if unknown := sorted(set(modes) - set(MODES)):
         parser.error(f"unknown modes {unknown}; choose from {', '.join(MODES)}")
     torch.set_flush_denormal(True)
     overrides = json.loads(args.overrides)
-    rows = []
-    for name, build in B.cases(256, B.DEFAULT_ASSETS_DIR, only=args.cases.split(",")):
+    if "fit" in modes and overrides.get("anchor", "rest") != "rest":
+        parser.error("mode fit needs anchor 'rest' (with another anchor the start is the given frames themselves)")
+    rows = json.loads(args.out.read_text()) if args.append and args.out and args.out.exists() else []
+    for _, build in B.cases(256, B.DEFAULT_ASSETS_DIR, only=args.cases.split(",")):
         case = build()
         for mode in modes:
             start = time.perf_counter()
