@@ -370,6 +370,14 @@ class Refiner:
                                                  crease=crease)
         return self._graphs[crease]
 
+    def deformation_graph(self, raw: np.ndarray, config: RefineConfig | None = None) -> DeformationGraph:
+        """A fresh deformation graph of ``config`` (default: the refiner's) on the welded frames ``raw``
+        [T, W, 3], its corrections zero: with ``anchor="rest"`` its frames are the node-wise rigid fits to
+        ``raw``, the start of every refinement run."""
+        cfg = config or self.config
+        return DeformationGraph(self.graph_weights(cfg.crease), len(raw), len(self._rest), cfg.residuals, cfg.anchor,
+                                self._rest, raw, cfg.keyframe_every)
+
     @property
     def renderer(self):
         if self._renderer is None:
@@ -534,8 +542,7 @@ class Refiner:
         num_frames = len(raw)
         torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)
-        model = DeformationGraph(self.graph_weights(cfg.crease), num_frames, len(self._rest), cfg.residuals, cfg.anchor,
-                                 self._rest, raw, cfg.keyframe_every)
+        model = self.deformation_graph(raw, cfg)
         raw_t = torch.as_tensor(raw)
         depth_ref = raw_t
         if cfg.w_depth > 0 and cfg.depth_reference == "start":

@@ -33,7 +33,6 @@ import torch
 
 from feedforward import metrics
 from refine import benchmark as B
-from refine.graph import DeformationGraph
 from refine.optimize import RefineConfig, Refiner, View
 from render.camera import default_camera, orthogonal_views
 from render.renderer import RenderConfig, Renderer
@@ -49,8 +48,7 @@ def graph_fit(refiner: Refiner, frames: np.ndarray) -> np.ndarray:
     if cfg.anchor != "rest":
         raise ValueError(f"fit needs anchor='rest' (with {cfg.anchor!r} the start is the given frames themselves)")
     welded = refiner.weld.reduce(frames.astype(np.float32))
-    model = DeformationGraph(refiner.graph_weights(cfg.crease), len(welded), len(refiner._rest), cfg.residuals,
-                             cfg.anchor, refiner._rest, welded, cfg.keyframe_every)
+    model = refiner.deformation_graph(welded)
     fitted = Refiner._frames(model, welded, np.arange(0 if cfg.refine_frame0 else 1, len(welded)))
     return refiner.weld.expand(fitted)
 
