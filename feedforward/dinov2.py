@@ -83,7 +83,9 @@ def official_to_transformers(state: dict[str, torch.Tensor], target_keys: set[st
 
 
 def load_dinov2(path: str | Path):
-    """A ``transformers.Dinov2Model`` with the weights at ``path`` (folder or official state dict)."""
+    """A ``transformers.Dinov2Model`` with the weights at ``path`` (folder or official state dict). The official
+    layout does not store the head count: heads are 64 wide, as in every published DINOv2 (ViT-S/B/L/g: 6, 12,
+    16, 24 heads)."""
     Dinov2Config, Dinov2Model = _transformers()
     path = Path(path)
     if not path.exists():

@@ -75,6 +75,9 @@ class TrainConfig:
     """DataLoader worker processes."""
     resume: bool = True
     """Continue from OUT/last.safetensors when present."""
+    init: str = ""
+    """Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule; its network must be
+    the one the --net-* options give). Ignored when the run resumes from OUT/last.safetensors."""
     bf16: str = "auto"
     """bf16 autocast: auto (CUDA with bf16 only), on, off."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -164,12 +167,39 @@ def plot_curve(log_path: str | Path, png_path: str | Path, static: float | None 
     plt.close(fig)
 
 
+class _Skip(torch.utils.data.Sampler):
+    """``sampler``'s indices from the ``skip``-th on (drawing indices only: no window is loaded)."""
+
+    def __init__(self, sampler, skip: int):
+        self.sampler, self.skip = sampler, skip
+
+    def __iter__(self):
+        it = iter(self.sampler)
+        for _ in range(self.skip):
+            next(it)
+        return it
+
+    def __len__(self) -> int:
+        return len(self.sampler) - self.skip
+
+
+def _check_same_network(found: NetworkConfig, wanted: NetworkConfig, where, what: str = "") -> None:
+    if found != wanted:
+        changed = sorted(k for k, v in wanted.to_dict().items() if found.to_dict()[k] != v)
+        raise InputError(f"{where} holds {what}another network ({', '.join(changed)} differ); "
+                         "give the same --net-* options" + (" or another --out" if what else ""))
+
+
 def train(config: TrainConfig, log=print) -> Path:
     """Train (or resume) and return the folder with ``last.safetensors`` and ``best.safetensors``."""
     rank, world = _distributed()
     device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
     torch.manual_seed(config.seed)
     out = Path(config.out)
+    start = None
+    if config.init:  # checked before any clip is rendered
+        start, _ = load_model(config.init, device=str(device))
+        _check_same_network(start.config, config.network, config.init)
     out.mkdir(parents=True, exist_ok=True)
     cache = ClipCache(config.cache, ClipConfig(size=config.clip_size, views=1))
     # every rank renders its share of the cache first, then all of them see every clip
@@ -187,19 +217,21 @@ def train(config: TrainConfig, log=print) -> Path:
     step, best, history = 0, math.inf, []
     if config.resume and (out / "last.safetensors").is_file() and (out / "optimizer.safetensors").is_file():
         state, _ = load_model(out / "last.safetensors", device=str(device))
-        if state.config != config.network:
-            changed = sorted(k for k, v in config.network.to_dict().items() if state.config.to_dict()[k] != v)
-            raise InputError(f"{out} holds a run of another network ({', '.join(changed)} differ); "
-                             "give the same --net-* options or another --out")
+        _check_same_network(state.config, config.network, out, "a run of ")
         model.load_state_dict(state.state_dict())
         extra = load_optimizer(out / "optimizer.safetensors", optimizer)
         step, best, history = extra["step"], extra["best"], extra["history"]
         log(f"resumed at step {step}")
+    elif start is not None:
+        model.load_state_dict(start.state_dict())
+        log(f"initialised from {config.init}")
     ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     dataset = WindowDataset(paths, points=config.tracked_points, length=config.window, strides=config.strides,
                             samples_per_clip=10_000, seed=config.seed + 7919 * rank)
-    sampler = torch.utils.data.RandomSampler(dataset, replacement=True, num_samples=10**9,
-                                             generator=torch.Generator().manual_seed(config.seed + rank))
+    # a resumed run skips the windows the steps before it drew, so it sees what an uninterrupted run would
+    sampler = _Skip(torch.utils.data.RandomSampler(dataset, replacement=True, num_samples=10**9,
+                                                   generator=torch.Generator().manual_seed(config.seed + rank)),
+                    step * config.batch)
     loader = iter(torch.utils.data.DataLoader(dataset, batch_size=config.batch, sampler=sampler, collate_fn=collate,
                                               num_workers=config.workers, persistent_workers=config.workers > 0))
     use_bf16 = config.bf16 == "on" or (config.bf16 == "auto" and device.type == "cuda" and torch.cuda.is_bf16_supported())

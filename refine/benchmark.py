@@ -106,8 +106,18 @@ def static_method(case: BenchmarkCase) -> np.ndarray:
 _PREDICTORS: dict = {}
 
 
+def use_checkpoint(path: str | Path | None = None) -> None:
+    """The network that ``raw`` and the refined methods start from: ``path``, or the shipped checkpoint when
+    None. A missing or unreadable file is an :class:`InputError` here, before any case runs."""
+    from feedforward.predict import MotionPredictor
+
+    _PREDICTORS.pop("raw", None)
+    if path is not None:
+        _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(path)
+
+
 def raw_method(case: BenchmarkCase) -> np.ndarray:
-    """The feed-forward network (the shipped checkpoint) on the input view."""
+    """The feed-forward network (the shipped checkpoint, or :func:`use_checkpoint`'s) on the input view."""
     from feedforward.predict import SHIPPED_CHECKPOINT, MotionPredictor
 
     if "raw" not in _PREDICTORS:
@@ -313,10 +323,13 @@ def cases(size: int, assets_dir: Path | None, quick: bool = False,
 
 def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.CHAMFER_SAMPLES,
         assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
-        quiet: bool = False, only: list[str] | None = None) -> list[dict]:
+        quiet: bool = False, only: list[str] | None = None, checkpoint: str | Path | None = None) -> list[dict]:
+    """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
+    refined methods start from (default the shipped one), named in each row."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise InputError(f"unknown method(s) {', '.join(unknown)}; available: {', '.join(METHODS)}")
+    use_checkpoint(checkpoint)
     console = make_console(quiet)
     rows = []
     with atomic_dir(out, overwrite=overwrite) as tmp:
@@ -332,6 +345,8 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
                            "frames": case.gt.num_frames, "vertices": int(case.gt.vertices.shape[1]),
                            "method": method, "method_seconds": seconds, "config": case.config,
                            "metrics": evaluate(case, pred, size, samples)}
+                    if checkpoint is not None and method != "static":
+                        row["checkpoint"] = Path(checkpoint).name
                     if getattr(METHODS[method], "last_info", None):
                         row["refine"] = METHODS[method].last_info  # e.g. escalation stages
                     rows.append(row)
@@ -354,13 +369,15 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--assets", default=str(DEFAULT_ASSETS_DIR), help="folder of the real assets")
     parser.add_argument("--quick", action="store_true", help="two tiny cases (for tests)")
     parser.add_argument("--cases", default="", help="comma-separated substrings: run only the matching cases")
+    parser.add_argument("--checkpoint", default=None,
+                        help="network checkpoint that raw and the refined methods start from (default: the shipped one)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     assets = Path(args.assets)
     run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
         assets if assets.is_dir() else None, args.quick, args.overwrite, args.quiet,
-        [c.strip() for c in args.cases.split(",") if c.strip()] or None)
+        [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint)
     return 0
 
 

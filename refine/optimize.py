@@ -36,7 +36,7 @@ import torch
 from regularizers.arap import ARAPLoss
 from regularizers.losses import (acceleration, laplacian_smoothness, mask_distance, multiscale_silhouette_loss, pixel_loss,
                                  prior_deviation, projected_silhouette_chamfer, ssim_loss, uniform_laplacian, velocity)
-from regularizers.perceptual import perceptual_from_spec
+from regularizers.perceptual import PERCEPTUAL_SPECS, perceptual_from_spec
 from render.camera import Camera
 from render.errors import InputError
 from render.io.mesh import weld
@@ -116,7 +116,8 @@ class RefineConfig:
     w_perceptual: float = 0.05
     """Weight of the perceptual (LPIPS-form) distance to the input frames."""
     perceptual: str = "filterbank"
-    """Perceptual backbone: ``filterbank`` (offline default) or ``lpips:VGG_PATH[,LIN_PATH]``."""
+    """Perceptual backbone: ``filterbank`` (offline default), ``network[:CHECKPOINT]`` (the feed-forward network's
+    image encoder; default the shipped checkpoint) or ``lpips:VGG_PATH[,LIN_PATH]``."""
     w_pixel: float = 0.0
     """Weight of the L1 pixel loss."""
     w_ssim: float = 0.0
@@ -257,12 +258,12 @@ class RefineConfig:
         if not sigmas or any(not (0 <= x <= 64) for x in sigmas):
             raise InputError(f"silhouette_blur sigmas must lie in [0, 64], got {self.silhouette_blur!r}")
         spec = str(self.perceptual)
-        if spec != "filterbank" and not spec.startswith("lpips:"):
-            raise InputError(f"perceptual must be 'filterbank' or 'lpips:VGG_PATH[,LIN_PATH]', got {spec!r}")
-        if spec.startswith("lpips:"):
-            for path in filter(None, spec[len("lpips:"):].split(",")):
-                if not Path(path).is_file():
-                    raise InputError(f"perceptual weights not found: {path}")
+        if spec not in ("filterbank", "network") and not spec.startswith(("lpips:", "network:")):
+            raise InputError(f"perceptual must be {PERCEPTUAL_SPECS}, got {spec!r}")
+        paths = spec[len("lpips:"):].split(",") if spec.startswith("lpips:") else spec.split(":", 1)[1:]
+        for path in filter(None, paths):
+            if not Path(path).is_file():
+                raise InputError(f"perceptual weights not found: {path}")
         if self.start not in ("raw", "static", "auto"):
             raise InputError(f"start must be 'raw', 'static' or 'auto', got {self.start!r}")
         if not 0 <= self.start_margin <= 1:

@@ -1,1 +1,7 @@
-"""ARAP, perceptual, silhouette and temporal regularizers (issue "Test-time refinement"): not built yet."""
+"""The refinement's losses and regularisers, pure torch (docs/refinement.md, "What is optimised").
+
+- :mod:`regularizers.arap`: ARAP energy with cotangent weights and Procrustes-fitted ("ARAP rotation") rotations.
+- :mod:`regularizers.perceptual`: an LPIPS-form perceptual distance with a pluggable backbone.
+- :mod:`regularizers.losses`: silhouette, pixel and SSIM losses; velocity, acceleration and Laplacian
+  smoothness; deviation from the feed-forward prior; the projected-silhouette chamfer.
+"""

@@ -181,3 +181,36 @@ class LaplacianSmoothness(torch.nn.Module):
 
     def forward(self, field: torch.Tensor) -> torch.Tensor:
         return laplacian_smoothness(field, self.laplacian)
+
+
+class PixelLoss(torch.nn.Module):
+    """:func:`pixel_loss` (``l1`` or ``l2``) of images [B, H, W, 3] as a module."""
+
+    def __init__(self, kind: str = "l1"):
+        super().__init__()
+        self.kind = kind
+
+    def forward(self, rgb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return pixel_loss(rgb, target, self.kind)
+
+
+class SSIMLoss(torch.nn.Module):
+    """:func:`ssim_loss` of images [B, H, W, 3] as a module."""
+
+    def __init__(self, window: int = 7):
+        super().__init__()
+        self.window = window
+
+    def forward(self, rgb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return ssim_loss(rgb, target, self.window)
+
+
+class PriorDeviation(torch.nn.Module):
+    """:func:`prior_deviation` from a fixed feed-forward prior [T, V, 3]."""
+
+    def __init__(self, prior: torch.Tensor):
+        super().__init__()
+        self.register_buffer("prior", torch.as_tensor(prior))
+
+    def forward(self, vertices: torch.Tensor) -> torch.Tensor:
+        return prior_deviation(vertices, self.prior.to(vertices.dtype))

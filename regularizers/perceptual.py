@@ -193,13 +193,58 @@ class LPIPS(torch.nn.Module):
         return perceptual_distance(x, y, self.backbone, self.layer_weights)
 
 
+class ConvStackBackbone(FeatureBackbone):
+    """The activations after each nonlinearity of a frozen convolutional stack (for example the feed-forward
+    network's own image encoder, :func:`network_encoder_backbone`)."""
+
+    def __init__(self, layers: torch.nn.Sequential):
+        super().__init__()
+        self.layers = layers.eval()
+        for p in self.layers.parameters():
+            p.requires_grad_(False)
+        if not any(isinstance(m, (torch.nn.GELU, torch.nn.ReLU)) for m in layers):
+            raise ValueError("the convolutional stack has no nonlinearity to take features after")
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.layers.eval()  # frozen
+        return self
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        features, x = [], images
+        for layer in self.layers:
+            x = layer(x)
+            if isinstance(layer, (torch.nn.GELU, torch.nn.ReLU)):
+                features.append(x)
+        return features
+
+
+def network_encoder_backbone(checkpoint: str | Path | None = None) -> ConvStackBackbone:
+    """The convolutional image encoder of a feed-forward checkpoint (default: the shipped one), frozen."""
+    from feedforward.checkpoint import load_model
+    from feedforward.predict import SHIPPED_CHECKPOINT
+
+    model, _ = load_model(checkpoint or SHIPPED_CHECKPOINT)
+    encoder = getattr(model.image_encoder, "net", None)
+    if not isinstance(encoder, torch.nn.Sequential):
+        raise ValueError(f"{checkpoint or SHIPPED_CHECKPOINT} has no convolutional image encoder "
+                         f"({model.config.image_encoder})")
+    return ConvStackBackbone(encoder)
+
+
+PERCEPTUAL_SPECS = "'filterbank', 'network[:CHECKPOINT]' or 'lpips:VGG_PATH[,LIN_PATH]'"
+
+
 def perceptual_from_spec(spec: str | None) -> torch.nn.Module:
-    """A per-image distance module [B, 3, H, W] x 2 -> [B] from a short spec: ``filterbank`` (default) or
+    """A per-image distance module [B, 3, H, W] x 2 -> [B] from a short spec: ``filterbank`` (default),
+    ``network[:CHECKPOINT]`` (the feed-forward network's image encoder, default the shipped checkpoint) or
     ``lpips:VGG_PATH[,LIN_PATH]``."""
     spec = spec or "filterbank"
     if spec == "filterbank":
         return LPIPS(FilterBankBackbone())
+    if spec == "network" or spec.startswith("network:"):
+        return LPIPS(network_encoder_backbone(spec[len("network:"):] or None))
     if spec.startswith("lpips:"):
         paths = spec[len("lpips:"):].split(",")
         return LPIPS.from_files(paths[0], paths[1] if len(paths) > 1 and paths[1] else None)
-    raise ValueError(f"unknown perceptual backbone {spec!r}: use 'filterbank' or 'lpips:VGG_PATH[,LIN_PATH]'")
+    raise ValueError(f"unknown perceptual backbone {spec!r}: use {PERCEPTUAL_SPECS}")

@@ -55,6 +55,24 @@ def test_static_baseline_metrics_are_the_motion_itself():
     assert perfect["iou_input"] > 0.75 and result["iou_input"] < perfect["iou_input"] - 0.05
 
 
+def test_benchmark_runs_another_checkpoint_and_names_it(tmp_path):
+    from feedforward.predict import POSE_CHECKPOINT
+
+    try:
+        shipped = B.run(["raw"], tmp_path / "a", size=40, samples=2000, assets_dir=None, quick=True, quiet=True)
+        other = B.run(["static", "raw"], tmp_path / "b", size=40, samples=2000, assets_dir=None, quick=True,
+                      quiet=True, checkpoint=POSE_CHECKPOINT)
+        assert all("checkpoint" not in r for r in shipped)
+        assert [r.get("checkpoint") for r in other] == [None, POSE_CHECKPOINT.name] * 2
+        assert [r["metrics"]["rec_mse"] for r in shipped] != [r["metrics"]["rec_mse"] for r in other[1::2]]
+        # a missing checkpoint is refused before any output is written
+        with pytest.raises(InputError, match="checkpoint not found"):
+            B.run(["raw"], tmp_path / "c", quick=True, assets_dir=None, quiet=True, checkpoint=tmp_path / "no.safetensors")
+        assert not (tmp_path / "c").exists()
+    finally:
+        B.use_checkpoint(None)
+
+
 def test_unknown_method_is_refused(tmp_path):
     with pytest.raises(InputError, match="unknown method"):
         B.run(["magic"], tmp_path / "x", quick=True, assets_dir=None, quiet=True)

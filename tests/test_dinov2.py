@@ -17,13 +17,15 @@ from render.errors import InputError  # noqa: E402
 
 
 def tiny_dinov2():
-    config = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, patch_size=14,
-                                       image_size=56, mlp_ratio=4)
+    # 64-wide heads, as in every published DINOv2 (the official layout does not store the head count), and
+    # weights large enough that attention is far from uniform, so a wrong head count changes the output
+    config = transformers.Dinov2Config(hidden_size=128, num_hidden_layers=2, num_attention_heads=2, patch_size=14,
+                                       image_size=56, mlp_ratio=2)
     torch.manual_seed(0)
     model = transformers.Dinov2Model(config).eval()
     with torch.no_grad():
         for p in model.parameters():
-            p.normal_(0, 0.05)
+            p.normal_(0, 0.3)
     return model
 
 
@@ -67,7 +69,12 @@ def test_both_weight_formats_load_to_the_same_network(tmp_path):
     expected = reference(pixel_values=x).last_hidden_state
     for path in (tmp_path / "hf", tmp_path / "official.pth"):
         loaded = load_dinov2(path).eval()
-        torch.testing.assert_close(loaded(pixel_values=x).last_hidden_state, expected, atol=1e-5, rtol=1e-5)
+        assert loaded.config.num_attention_heads == 2
+        torch.testing.assert_close(loaded(pixel_values=x).last_hidden_state, expected, atol=1e-4, rtol=1e-4)
+    # the check has power: the same weights split into other heads give another output
+    other = transformers.Dinov2Model(transformers.Dinov2Config(**(reference.config.to_dict() | {"num_attention_heads": 4})))
+    other.load_state_dict(reference.state_dict())
+    assert (other.eval()(pixel_values=x).last_hidden_state - expected).abs().max() > 1e-2
 
 
 def test_network_with_a_frozen_dinov2_encoder(tmp_path):

@@ -233,6 +233,55 @@ def test_short_training_lowers_the_loss(tmp_path):
                                                                       "--net-silhouette-moments", "false"]))
 
 
+def test_a_resumed_run_ends_where_an_uninterrupted_one_does(tmp_path):
+    """Resuming restores the weights, the optimiser and the step, and skips the windows already drawn."""
+    from feedforward import train as T
+
+    def run(out, steps):
+        args = _tiny_train_args(tmp_path, steps)
+        args[1] = str(tmp_path / out)
+        T.train(T.config_from_args(args + ["--validate-every", "2", "--lr", "2e-3"]), log=lambda *a: None)
+        return load_model(tmp_path / out / "last.safetensors")[0].state_dict()
+
+    whole = run("whole", 4)
+    run("parts", 2)
+    resumed = run("parts", 4)
+    for name, value in whole.items():
+        torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=name)
+
+
+def test_training_can_start_from_a_checkpoint(tmp_path):
+    from feedforward import train as T
+    from feedforward.checkpoint import load_model, read_metadata
+    from render.errors import InputError
+
+    args = _tiny_train_args(tmp_path, 2)
+    T.train(T.config_from_args(args), log=lambda *a: None)
+    start, _ = load_model(tmp_path / "run" / "last.safetensors")
+    # a fine-tuning run with a zero learning rate keeps the weights it started from, and records where from
+    logs = []
+    tuned = args[:1] + [str(tmp_path / "tuned")] + args[2:] + ["--init", str(tmp_path / "run" / "last.safetensors"),
+                                                               "--lr", "0"]
+    T.train(T.config_from_args(tuned), log=logs.append)
+    assert any("initialised from" in line for line in logs)
+    end, extra = load_model(tmp_path / "tuned" / "last.safetensors")
+    for (name, a), b in zip(start.state_dict().items(), end.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert extra["train"]["init"].endswith("last.safetensors")
+    # without --init the same run starts elsewhere
+    T.train(T.config_from_args(args[:1] + [str(tmp_path / "fresh")] + args[2:] + ["--lr", "0", "--seed", "3"]),
+            log=lambda *a: None)
+    fresh, _ = load_model(tmp_path / "fresh" / "last.safetensors")
+    assert not all(torch.equal(a, b) for a, b in zip(start.state_dict().values(), fresh.state_dict().values()))
+    # another network is a clear error before any clip is rendered
+    with pytest.raises(InputError, match="width"):
+        T.train(T.config_from_args(args[:1] + [str(tmp_path / "other")] + args[2:] +
+                                   ["--init", str(tmp_path / "run" / "last.safetensors"), "--net-width", "16",
+                                    "--cache", str(tmp_path / "unused")]))
+    assert not (tmp_path / "unused").exists()
+    assert read_metadata(tmp_path / "tuned" / "last.safetensors")["extra"]["step"] == 2
+
+
 @pytest.mark.timeout(300)
 def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -242,6 +291,33 @@ def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
                             timeout=280)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "run" / "last.safetensors").is_file()
+
+
+def test_ablation_switches_change_what_the_network_attends_to():
+    """With the same (random, non-zero) weights: without global attention a frame's output depends on no
+    other frame's image; with it, it does; dropping frame attention or the reference token changes the output."""
+    torch.manual_seed(0)
+    weights = MotionNetwork(TINY).state_dict()
+    weights = {k: torch.randn_like(v) * 0.2 if v.is_floating_point() else v for k, v in weights.items()}
+
+    def net(**switches):
+        model = MotionNetwork(replace(TINY, **switches)).eval()
+        missing, _ = model.load_state_dict(weights, strict=False)  # the same weights, less any switched off
+        assert not missing
+        return model
+
+    inputs = list(_inputs(1, 5, 40))
+    changed = [x.clone() for x in inputs]
+    changed[0][:, 2] = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(9))
+    others = [0, 1, 3, 4]
+    with torch.no_grad():
+        full, full_changed = net()(*inputs), net()(*changed)
+        local, local_changed = net(global_attention=False)(*inputs), net(global_attention=False)(*changed)
+        assert (full[:, others] - full_changed[:, others]).abs().max() > 1e-4
+        torch.testing.assert_close(local[:, others], local_changed[:, others])
+        assert (local[:, 2] - local_changed[:, 2]).abs().max() > 1e-4
+        assert (net(frame_attention=False)(*inputs) - full).abs().max() > 1e-4
+        assert (net(reference_token=False)(*inputs) - full).abs().max() > 1e-4
 
 
 def test_ablation_command_prints_the_table(tmp_path, capsys):

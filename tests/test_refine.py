@@ -204,6 +204,34 @@ def test_refine_recovers_translated_frames(options):
     assert terms <= result.history[0].keys()  # the optional terms are really evaluated
 
 
+def test_a_second_view_with_its_own_camera_recovers_motion_along_the_first_views_rays():
+    """The sphere moves along the input camera's axis (depth, which its silhouette barely shows); a second
+    video from the camera 90 degrees round sees that motion across its image, and the two-view refinement
+    recovers it where the one-view refinement cannot."""
+    from render.camera import orthogonal_views
+    from render.renderer import RenderConfig, Renderer
+
+    v, f, c = _sphere(2)
+    front, side = orthogonal_views(default_camera(48, 48))[:2]
+    axis = np.asarray(front.position, np.float64) - np.asarray(front.target, np.float64)
+    axis = (axis / np.linalg.norm(axis)).astype(np.float32)
+    gt = np.stack([v, v + 0.08 * axis, v - 0.08 * axis]).astype(np.float32)
+    renderer = Renderer(f, c, RenderConfig(spp=8))
+    views = []
+    for cam in (front, side):
+        rgb, alpha = renderer.render_numpy(gt, cam, seed=1)
+        views.append(View(cam, rgb[:, 0], alpha[:, 0]))
+    raw = np.repeat(v[None], 3, axis=0)
+    cfg = RefineConfig(iters=40, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, w_perceptual=0.0,
+                       w_acceleration=0.0)
+    depth_error = lambda x: np.abs(((x - gt) @ axis)[1:]).mean()
+    one = Refiner(v, f, c, cfg).refine(raw, views[:1]).vertices
+    two = Refiner(v, f, c, cfg).refine(raw, views).vertices
+    before = depth_error(raw)
+    assert depth_error(two) < 0.3 * before and depth_error(two) < 0.5 * depth_error(one), (
+        before, depth_error(one), depth_error(two))
+
+
 def test_deterministic_refinement_is_bitwise_reproducible():
     """RefineConfig.deterministic: one render thread and torch's deterministic algorithms while refining
     give the same vertices, bit for bit, on every run; torch's setting is restored afterwards."""
@@ -431,6 +459,55 @@ def test_divergence_guard_restores_best(monkeypatch):
     monkeypatch.setattr(refiner, "_loss_terms", lambda *a: {"arap": real(*a)["arap"] * float("nan")})
     result = refiner.refine(raw, [])
     assert result.stopped == "diverged" and np.array_equal(result.vertices, raw)
+
+
+def test_divergence_guard_restores_the_best_iterate_when_the_loss_keeps_rising(monkeypatch):
+    """A loss that keeps rising (here a term that grows with every call, whatever the parameters) makes the
+    guard restore the best checked iterate and halve the learning rate."""
+    v, f, c = _sphere(1)
+    raw = np.repeat(v[None], 4, axis=0) + np.array([0.03, 0.0, 0.0])
+    raw[0] = v
+    config = RefineConfig(iters=80, mode="retarget", nodes=8, check_every=5, divergence_patience=2, curriculum=0)
+    refiner = Refiner(v, f, c, config)
+    real = refiner._loss_terms
+    calls = {"n": 0}
+
+    def rising(*args):
+        calls["n"] += 1
+        terms = real(*args)
+        terms["arap"] = terms["arap"] + 0.01 * max(0, calls["n"] - 20)  # rises after iteration 20
+        return terms
+
+    monkeypatch.setattr(refiner, "_loss_terms", rising)
+    result = refiner.refine(raw, [])
+    events = [h.get("event", "") for h in result.history]
+    assert result.restores >= 1 and any("kept rising" in e for e in events)
+    assert result.best_iter < 25 and result.stopped == "iterations" and np.isfinite(result.vertices).all()
+    # without the rising term the same run neither restores nor keeps an early iterate
+    monkeypatch.setattr(refiner, "_loss_terms", real)
+    plain = refiner.refine(raw, [])
+    assert plain.restores == 0 and plain.best_iter > 25
+
+
+def test_curriculum_unlocks_frames_in_order_and_batches_are_mini_batches(monkeypatch):
+    v, f, c = _sphere(0)
+    raw = np.repeat(v[None], 21, axis=0)
+    refiner = Refiner(v, f, c, RefineConfig(iters=40, mode="retarget", nodes=4, curriculum=0.5, frames_per_iter=3))
+    real = refiner._loss_terms
+    batches = []
+
+    def record(model, raw_t, batch, *rest):
+        batches.append(np.asarray(batch).copy())
+        return real(model, raw_t, batch, *rest)
+
+    monkeypatch.setattr(refiner, "_loss_terms", record)
+    refiner.refine(raw, [])
+    assert len(batches) == 40 and all(len(b) == 3 and len(set(b)) == 3 and 0 not in b for b in batches)
+    # unlocked in order over the first half of the run (frames 1..20): iteration i sees frames up to
+    # ceil((i + 1) / 20 * 20), then all of them
+    for i, b in enumerate(batches):
+        assert b.max() <= max(3, min(20, i + 1)), (i, b)
+    assert set(np.concatenate(batches[20:])) - set(range(1, 11))  # late batches reach the last frames
 
 
 def test_refine_config_and_input_errors():

@@ -128,6 +128,9 @@ def test_fast_mode_and_reproducibility(tiny, tmp_path):
     assert not (tmp_path / "a" / "refined.npz").exists() and not (tmp_path / "a" / "compare.mp4").exists()
     a, b = load_npz(tmp_path / "a" / "raw.npz"), load_npz(tmp_path / "b" / "raw.npz")
     assert np.array_equal(a.vertices, b.vertices)  # seeded
+    # the fast mode's frames are the shipped network's, which moves the mesh (not the static baseline)
+    assert np.abs(a.vertices[1:] - a.vertices[:1]).max() > 1e-4
+    assert json.loads((tmp_path / "a" / "report.json").read_text())["checkpoint"].endswith("motion_small.safetensors")
     result = compare([str(tmp_path / "a"), str(tmp_path / "b")])
     assert result["mean_distance"] == 0
     with pytest.raises(Exception):
@@ -159,6 +162,24 @@ def test_one_frame_video(tiny, tmp_path):
                  "--decode-size", str(SIZE), "--size", "32"]) == 0
     seq = load_npz(out / "refined.npz")
     assert seq.vertices.shape[0] == 1
+
+
+def test_auto_alignment_fits_a_mesh_that_does_not_sit_where_the_video_shows_it(tiny, tmp_path):
+    mesh = load_mesh(tiny / "ball.ply")
+    centre = mesh.vertices.mean(axis=0)
+    shift = np.array([6.0, 2.0, 0.0])  # the camera looks past the ball: in its view the mesh sits off the video's
+    cam = Camera(position=tuple(centre + shift + [0, 0, 2.2 * 14]), target=tuple(centre + shift), width=SIZE,
+                 height=SIZE)
+    save_cameras(tmp_path / "cam.json", [cam])
+    reports = {}
+    for mode in ("auto", "off"):
+        out = tmp_path / mode
+        assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--camera", str(tmp_path / "cam.json"),
+                     "--out", str(out), "--iters", "0", "--quiet", "--no-compare-video", "--align", mode]) == 0
+        reports[mode] = json.loads((out / "report.json").read_text())["alignment"]
+    auto = reports["auto"]
+    assert auto["iou_before"] < 0.6 and auto["applied"] and auto["iou_after"] > 0.85, auto
+    assert reports["off"] == {"mode": "off", "applied": False}
 
 
 def test_camera_file_and_multiview(tiny, tmp_path):

@@ -295,6 +295,34 @@ def test_perceptual_spec():
         perceptual_from_spec("alexnet")
 
 
+def test_network_encoder_backbone_is_the_shipped_image_encoder_frozen():
+    from torch.autograd import gradcheck
+
+    from feedforward.checkpoint import load_model
+    from feedforward.predict import SHIPPED_CHECKPOINT
+    from refine.optimize import RefineConfig
+    from regularizers.perceptual import ConvStackBackbone
+    from render.errors import InputError
+
+    lpips = perceptual_from_spec("network")
+    model, _ = load_model(SHIPPED_CHECKPOINT)
+    x, y = torch.rand(2, 3, 48, 48), torch.rand(2, 3, 48, 48)
+    features = lpips.backbone(x)
+    assert len(features) == 4 and [f.shape[-1] for f in features] == [24, 12, 6, 3]
+    torch.testing.assert_close(features[-1], model.image_encoder.net[:-1](x))  # the encoder's last activation
+    assert not any(p.requires_grad for p in lpips.parameters())
+    assert float(lpips(x, x).abs().max()) == 0 and (lpips(x, y) > 0).all()
+    # differentiable in the images (float64 copy, finite differences)
+    backbone = ConvStackBackbone(model.image_encoder.net.double())
+    a, b = torch.rand(1, 3, 16, 16, dtype=torch.float64), torch.rand(1, 3, 16, 16, dtype=torch.float64)
+    assert gradcheck(lambda p: perceptual_distance(p, b, backbone).sum(), (a.requires_grad_(True),), eps=1e-6, atol=1e-5)
+    assert RefineConfig(perceptual="network").perceptual == "network"
+    with pytest.raises(InputError, match="not found"):
+        RefineConfig(perceptual="network:/no/such.safetensors")
+    with pytest.raises(ValueError, match="nonlinearity"):
+        ConvStackBackbone(torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3)))
+
+
 def test_thin_modules_match_functions():
     from regularizers.losses import LaplacianSmoothness, SilhouetteLoss, TemporalSmoothness, multiscale_silhouette_loss
 
@@ -306,6 +334,50 @@ def test_thin_modules_match_functions():
     v, f = _sphere(0)
     field = torch.rand(2, len(v), 3)
     assert torch.allclose(LaplacianSmoothness(f, len(v))(field), laplacian_smoothness(field, uniform_laplacian(f, len(v))))
+
+
+def test_remaining_thin_modules_match_functions():
+    from regularizers.losses import PixelLoss, PriorDeviation, SSIMLoss
+
+    x, y = torch.rand(2, 16, 16, 3), torch.rand(2, 16, 16, 3)
+    assert torch.allclose(PixelLoss("l2")(x, y), pixel_loss(x, y, "l2")) and float(PixelLoss()(x, x)) == 0
+    assert torch.allclose(SSIMLoss(5)(x, y), ssim_loss(x, y, 5))
+    seq, prior = torch.rand(3, 4, 3, dtype=torch.float64), torch.rand(3, 4, 3)
+    assert torch.allclose(PriorDeviation(prior)(seq), prior_deviation(seq, prior.double()))
+
+
+def test_image_and_smoothness_losses_match_finite_differences():
+    """Every differentiable loss of losses.py and the perceptual distance, by torch's finite-difference
+    gradcheck in float64 (inputs away from the kinks: |x - y| > 0 for L1)."""
+    from torch.autograd import gradcheck
+
+    from regularizers.losses import multiscale_silhouette_loss
+    from regularizers.perceptual import FilterBankBackbone
+
+    g = torch.Generator().manual_seed(3)
+    d = dict(dtype=torch.float64)
+    a, b = torch.rand(2, 12, 12, generator=g, **d), torch.rand(2, 12, 12, generator=g, **d)
+    x, y = torch.rand(1, 12, 12, 3, generator=g, **d), torch.rand(1, 12, 12, 3, generator=g, **d)
+    seq, prior = torch.rand(4, 5, 3, generator=g, **d), torch.rand(4, 5, 3, generator=g, **d)
+    v, f = _sphere(0)
+    lap = uniform_laplacian(f, len(v))
+    field = torch.rand(2, len(v), 3, generator=g, **d)
+    bank = FilterBankBackbone().double()
+    checks = {
+        "silhouette mse": (lambda p: silhouette_loss(p, b), a),
+        "silhouette iou": (lambda p: silhouette_loss(p, b, "iou"), a),
+        "multi-scale silhouette": (lambda p: multiscale_silhouette_loss(p, b, (0.0, 1.0)), a),
+        "pixel l1": (lambda p: pixel_loss(p, y), x),
+        "pixel l2": (lambda p: pixel_loss(p, y, "l2"), x),
+        "ssim": (lambda p: ssim_loss(p, y, 5), x),
+        "velocity": (velocity, seq),
+        "acceleration": (acceleration, seq),
+        "prior": (lambda p: prior_deviation(p, prior), seq),
+        "laplacian": (lambda p: laplacian_smoothness(p, lap), field),
+        "perceptual": (lambda p: perceptual_distance(p.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), bank).sum(), x),
+    }
+    for name, (fn, value) in checks.items():
+        assert gradcheck(fn, (value.clone().requires_grad_(True),), eps=1e-6, atol=1e-5, rtol=1e-3), name
 
 
 def test_multiscale_silhouette_widens_the_basin():

@@ -64,3 +64,31 @@ def test_trained_windows_join_without_jumps(held_out_case):
     assert seams.max() < 3 * np.median(inside) + 1e-3, (seams, np.median(inside))
     motion = np.linalg.norm(whole - whole[:1], axis=-1).mean()
     assert np.linalg.norm(windowed - whole, axis=-1).mean() < 0.5 * motion + 1e-4
+
+
+def test_documented_commands_reproduce_the_shipped_checkpoints():
+    """docs/network.md's `mesh4d-train ... && cp OUT/best.safetensors CKPT` blocks give the network and the
+    training settings stored in each shipped checkpoint (so the documented command is the one that made it)."""
+    import re
+    import shlex
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from feedforward import train as T
+    from feedforward.checkpoint import read_metadata
+    from feedforward.model import NetworkConfig
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "network.md").read_text()
+    blocks = re.findall(r"```sh\n(\.venv/bin/mesh4d-train .*?)\ncp (\S+) (\S+)\n```", doc, re.S)
+    shipped = {Path(dst).name for _, _, dst in blocks}
+    assert {"motion_small.safetensors", "motion_pose.safetensors"} <= shipped, shipped
+    for command, src, dst in blocks:
+        config = T.config_from_args(shlex.split(command.replace("\\\n", " "))[1:])
+        assert src == f"{config.out}/best.safetensors", (src, config.out)
+        stored = read_metadata(root / dst)["extra"]["train"]
+        assert NetworkConfig.from_dict(stored.pop("network")) == config.network, dst
+        settings = asdict(config)
+        differ = {k: (settings[k], v) for k, v in stored.items()
+                  if k not in ("out", "resume") and k in settings and settings[k] != (tuple(v) if isinstance(v, list) else v)}
+        assert not differ, (dst, differ)
