@@ -26,28 +26,62 @@ default (the refinement measured worse from it; docs/network.md)."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:
-    """Frame indices of each window: frame 0 followed by up to ``window - 1`` consecutive later frames."""
+    """Frame indices of each window: frame 0 followed by up to ``window - 1`` consecutive later frames, the
+    later frames of window k starting at 1 + k ``stride``. ``stride = window - 1`` (the paper's) tiles the
+    clip; a smaller stride makes consecutive windows share ``window - 1 - stride`` frames, which
+    :func:`window_weights` cross-fades."""
+    if window < 2 or not 1 <= stride <= window - 1:
+        raise ValueError(f"windows start with frame 0: need window >= 2 and 1 <= stride <= window - 1, "
+                         f"got window {window}, stride {stride}")
     if num_frames <= window:
         return [np.arange(num_frames)]
-    if stride != window - 1:
-        raise ValueError("windows start with frame 0, so the stride must be window - 1")
     plans, start = [], 1
-    while start < num_frames:
-        plans.append(np.concatenate([[0], np.arange(start, min(start + stride, num_frames))]))
+    while True:
+        end = min(start + window - 1, num_frames)
+        plans.append(np.concatenate([[0], np.arange(start, end)]))
+        if end == num_frames:
+            return plans
         start += stride
-    return plans
+
+
+def window_weights(plans: list[np.ndarray]) -> list[np.ndarray]:
+    """Per window of :func:`window_plan`, the weight of each of its frames in the result, before normalising
+    each frame's weights to sum 1: 1 where one window has the frame, and a linear cross-fade where windows
+    share it (a window's weight rising over the frames it shares with the previous one, falling over those it
+    shares with the next). With ``stride >= (window - 1) / 2`` at most two windows share a frame and the
+    weights already sum to 1. Frame 0 is the reference, not blended."""
+    weights = []
+    for k, ids in enumerate(plans):
+        w = np.ones(len(ids))
+        later = ids[1:]
+        if k > 0:  # fade in over the frames shared with the previous window
+            shared = plans[k - 1][-1] - later[0] + 1
+            w[1:] = np.minimum(w[1:], (np.arange(len(later)) + 1) / (shared + 1))
+        if k + 1 < len(plans):  # fade out over the frames shared with the next window
+            shared = later[-1] - plans[k + 1][1] + 1
+            w[1:] = np.minimum(w[1:], (np.arange(len(later))[::-1] + 1) / (shared + 1))
+        weights.append(w)
+    return weights
 
 
 class MotionPredictor:
-    def __init__(self, model: MotionNetwork, device: str = "cpu", seed: int = 0):
+    """Inference with a network. ``window`` / ``window_stride`` override the network config's inference windows
+    (a stride below ``window - 1`` overlaps consecutive windows and cross-fades them: :func:`window_weights`)."""
+
+    def __init__(self, model: MotionNetwork, device: str = "cpu", seed: int = 0, window: int | None = None,
+                 window_stride: int | None = None):
         self.model = model.to(device).eval()
         self.device = device
         self.seed = seed
+        self.window = window or model.config.window
+        self.window_stride = window_stride or (self.window - 1 if window else model.config.window_stride)
+        window_plan(self.window + 1, self.window, self.window_stride)  # a bad pair is refused here
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path = SHIPPED_CHECKPOINT, device: str = "cpu") -> "MotionPredictor":
+    def from_checkpoint(cls, path: str | Path = SHIPPED_CHECKPOINT, device: str = "cpu", window: int | None = None,
+                        window_stride: int | None = None) -> "MotionPredictor":
         model, _ = load_model(path, device)
-        return cls(model, device)
+        return cls(model, device, window=window, window_stride=window_stride)
 
     @torch.no_grad()
     def predict_normalized(self, frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
@@ -78,12 +112,17 @@ class MotionPredictor:
         uv, _ = camera.project(torch.as_tensor(vertices, dtype=torch.float32))
         uv = torch.stack([uv[:, 0] / camera.width * 2 - 1, uv[:, 1] / camera.height * 2 - 1], dim=-1)
         video = torch.as_tensor(np.asarray(frames, np.float32)).permute(0, 3, 1, 2)
-        out = np.empty((len(frames),) + vertices.shape, np.float32)
-        plan = window_plan(len(frames), c.window, c.window_stride)
-        for ids in (track(plan, len(plan), "predicting") if track else plan):
+        out = np.zeros((len(frames),) + vertices.shape, np.float32)
+        total = np.zeros(len(frames), np.float32)
+        plan = window_plan(len(frames), self.window, self.window_stride)
+        windows = list(zip(plan, window_weights(plan)))
+        for ids, w in (track(windows, len(windows), "predicting") if track else windows):
             pred = self.model(video[ids][None].to(self.device), t(pts), t(pn), t(pc), t(vertices), t(vn), t(colors),
                               uv[None].to(self.device))[0]
-            out[ids] = pred.cpu().numpy()
+            w = w.astype(np.float32)
+            out[ids] += w[:, None, None] * pred.cpu().numpy()
+            total[ids] += w
+        out /= total[:, None, None]
         out[0] = vertices  # frame 0 is the reference mesh (the output contract)
         return out
 

@@ -196,8 +196,9 @@ def train(config: TrainConfig, log=print) -> Path:
     device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
     torch.manual_seed(config.seed)
     out = Path(config.out)
+    resuming = config.resume and (out / "last.safetensors").is_file() and (out / "optimizer.safetensors").is_file()
     start = None
-    if config.init:  # checked before any clip is rendered
+    if config.init and not resuming:  # checked before any clip is rendered
         start, _ = load_model(config.init, device=str(device))
         _check_same_network(start.config, config.network, config.init)
     out.mkdir(parents=True, exist_ok=True)
@@ -215,7 +216,7 @@ def train(config: TrainConfig, log=print) -> Path:
     model = MotionNetwork(config.network).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
     step, best, history = 0, math.inf, []
-    if config.resume and (out / "last.safetensors").is_file() and (out / "optimizer.safetensors").is_file():
+    if resuming:
         state, _ = load_model(out / "last.safetensors", device=str(device))
         _check_same_network(state.config, config.network, out, "a run of ")
         model.load_state_dict(state.state_dict())

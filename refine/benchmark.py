@@ -325,11 +325,29 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
         assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
         quiet: bool = False, only: list[str] | None = None, checkpoint: str | Path | None = None) -> list[dict]:
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
-    refined methods start from (default the shipped one), named in each row."""
+    refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
+    each of their rows and in the summary."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise InputError(f"unknown method(s) {', '.join(unknown)}; available: {', '.join(METHODS)}")
+    previous = _PREDICTORS.get("raw")
     use_checkpoint(checkpoint)
+    try:
+        return _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint)
+    finally:
+        _PREDICTORS.pop("raw", None)
+        if previous is not None:
+            _PREDICTORS["raw"] = previous
+
+
+def _checkpoint_record(path: str | Path) -> dict:
+    import hashlib
+
+    return {"path": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]}
+
+
+def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint) -> list[dict]:
+    record = _checkpoint_record(checkpoint) if checkpoint is not None else None
     console = make_console(quiet)
     rows = []
     with atomic_dir(out, overwrite=overwrite) as tmp:
@@ -345,8 +363,8 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
                            "frames": case.gt.num_frames, "vertices": int(case.gt.vertices.shape[1]),
                            "method": method, "method_seconds": seconds, "config": case.config,
                            "metrics": evaluate(case, pred, size, samples)}
-                    if checkpoint is not None and method != "static":
-                        row["checkpoint"] = Path(checkpoint).name
+                    if record is not None and method != "static":
+                        row["checkpoint"] = record
                     if getattr(METHODS[method], "last_info", None):
                         row["refine"] = METHODS[method].last_info  # e.g. escalation stages
                     rows.append(row)
@@ -354,7 +372,8 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
                     (tmp / method / f"{case.name.replace(':', '_')}.json").write_text(json.dumps(row, indent=1))
         table = markdown_table(rows)
         (tmp / "table.md").write_text(table + "\n")
-        (tmp / "summary.json").write_text(json.dumps({"rows": rows, "size": size, "samples": samples}, indent=1))
+        summary = {"rows": rows, "size": size, "samples": samples} | ({"checkpoint": record} if record else {})
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
         plot(rows, tmp / "plot.png")
     print(table)
     return rows

@@ -55,22 +55,27 @@ def test_static_baseline_metrics_are_the_motion_itself():
     assert perfect["iou_input"] > 0.75 and result["iou_input"] < perfect["iou_input"] - 0.05
 
 
-def test_benchmark_runs_another_checkpoint_and_names_it(tmp_path):
+def test_benchmark_runs_another_checkpoint_and_names_it(tmp_path, monkeypatch):
     from feedforward.predict import POSE_CHECKPOINT
 
-    try:
-        shipped = B.run(["raw"], tmp_path / "a", size=40, samples=2000, assets_dir=None, quick=True, quiet=True)
-        other = B.run(["static", "raw"], tmp_path / "b", size=40, samples=2000, assets_dir=None, quick=True,
-                      quiet=True, checkpoint=POSE_CHECKPOINT)
-        assert all("checkpoint" not in r for r in shipped)
-        assert [r.get("checkpoint") for r in other] == [None, POSE_CHECKPOINT.name] * 2
-        assert [r["metrics"]["rec_mse"] for r in shipped] != [r["metrics"]["rec_mse"] for r in other[1::2]]
-        # a missing checkpoint is refused before any output is written
-        with pytest.raises(InputError, match="checkpoint not found"):
-            B.run(["raw"], tmp_path / "c", quick=True, assets_dir=None, quiet=True, checkpoint=tmp_path / "no.safetensors")
-        assert not (tmp_path / "c").exists()
-    finally:
-        B.use_checkpoint(None)
+    shipped = B.run(["raw"], tmp_path / "a", size=40, samples=2000, assets_dir=None, quick=True, quiet=True)
+    other = B.run(["static", "raw"], tmp_path / "b", size=40, samples=2000, assets_dir=None, quick=True,
+                  quiet=True, checkpoint=POSE_CHECKPOINT)
+    assert all("checkpoint" not in r for r in shipped)
+    assert [r.get("checkpoint", {}).get("path") for r in other] == [None, str(POSE_CHECKPOINT)] * 2
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert len(summary["checkpoint"]["sha256"]) == 16
+    assert [r["metrics"]["rec_mse"] for r in shipped] != [r["metrics"]["rec_mse"] for r in other[1::2]]
+    # the choice is for that run only: the next run without one is the shipped network again
+    again = B.run(["raw"], tmp_path / "d", size=40, samples=2000, assets_dir=None, quick=True, quiet=True)
+    assert [r["metrics"] for r in again] == [r["metrics"] for r in shipped]
+    # a missing checkpoint is refused before any case is built
+    def no_cases(*args, **kwargs):
+        raise AssertionError("cases were built")
+
+    monkeypatch.setattr(B, "cases", no_cases)
+    with pytest.raises(InputError, match="checkpoint not found"):
+        B.run(["raw"], tmp_path / "c", quick=True, assets_dir=None, quiet=True, checkpoint=tmp_path / "no.safetensors")
 
 
 def test_unknown_method_is_refused(tmp_path):

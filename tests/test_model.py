@@ -120,6 +120,29 @@ def test_window_plan_covers_every_frame_once_after_frame_0():
         np.testing.assert_array_equal(np.sort(rest), np.arange(1, t))
 
 
+def test_overlapping_windows_share_frames_and_their_weights_cross_fade():
+    from feedforward.predict import window_weights
+
+    for t, window, stride in ((10, 4, 3), (10, 4, 2), (23, 6, 3), (40, 8, 2), (9, 9, 1), (30, 5, 1)):
+        plans = window_plan(t, window, stride)
+        assert all(p[0] == 0 and len(p) <= window and np.all(np.diff(p[1:]) == 1) for p in plans)
+        assert set(np.concatenate(plans)) == set(range(t))
+        if len(plans) > 1:
+            assert [p[1] for p in plans] == list(range(1, 1 + stride * len(plans), stride))
+        total = np.zeros(t)
+        for ids, w in zip(plans, window_weights(plans)):
+            assert (w > 0).all() and (w <= 1).all()
+            total[ids[1:]] += w[1:]
+        if 2 * stride >= window - 1:  # at most two windows share a frame: the cross-fade sums to 1 exactly
+            np.testing.assert_allclose(total[1:], 1.0)
+    w = window_weights(window_plan(10, 4, 2))  # windows 1-3, 3-5, 5-7, 7-9 share one frame each
+    np.testing.assert_allclose(w[0], [1, 1, 1, 0.5])
+    np.testing.assert_allclose(w[1], [1, 0.5, 1, 0.5])
+    for window, stride in ((4, 4), (4, 0), (1, 1)):
+        with pytest.raises(ValueError, match="stride"):
+            window_plan(10, window, stride)
+
+
 class _FrameLocal(torch.nn.Module):
     """A stand-in network whose answer for a frame depends on that frame alone (brightness -> lift)."""
 
@@ -145,6 +168,37 @@ def test_windows_are_stitched_in_order():
     np.testing.assert_allclose(a, b, atol=1e-6)
     np.testing.assert_allclose(a[3, :, 1] - v[:, 1], frames[3].mean(), atol=1e-6)
     np.testing.assert_array_equal(a[0], v)  # frame 0 is the reference mesh
+    # overlapping windows (a network that answers each frame alone agrees with itself on shared frames)
+    for window, stride in ((4, 2), (5, 1)):
+        overlapped = MotionPredictor(_FrameLocal(TINY), window=window, window_stride=stride)
+        np.testing.assert_allclose(overlapped.predict_normalized(frames, v, f, np.ones_like(v)), b, atol=1e-6)
+    with pytest.raises(ValueError, match="stride"):
+        MotionPredictor(_FrameLocal(TINY), window=4, window_stride=4)
+
+
+class _WindowBias(_FrameLocal):
+    """A stand-in whose answer depends on the window: every frame is lifted by the window's first later frame
+    number (so a seam between windows is a jump unless the windows are blended)."""
+
+    def forward(self, video, points, pn, pc, vertices, normals, colors, uv):
+        first = video[:, 1].mean() if video.shape[1] > 1 else video.new_zeros(())
+        return vertices[:, None] + (first + torch.zeros(video.shape[1]))[None, :, None, None] * torch.tensor([0.0, 1.0, 0.0])
+
+
+def test_overlapping_windows_blend_across_the_seam():
+    import trimesh
+
+    s = trimesh.creation.icosphere(1, radius=0.4)
+    v, f = np.asarray(s.vertices, np.float32), np.asarray(s.faces)
+    frames = np.stack([np.full((16, 16, 3), i / 20, np.float32) for i in range(12)])  # brightness = frame / 20
+    lift = lambda window, stride: MotionPredictor(_WindowBias(replace(TINY, window=window, window_stride=stride))
+                                                  ).predict_normalized(frames, v, f, np.ones_like(v))[:, 0, 1] - v[0, 1]
+    tiled = lift(5, 4)  # windows 1-4, 5-8, 9-11: lifts 0.05, 0.25, 0.45 with jumps of 0.2 at the seams
+    np.testing.assert_allclose(tiled[1:], np.repeat([0.05, 0.25, 0.45], [4, 4, 3]), atol=1e-6)
+    faded = lift(5, 2)  # windows start at 1, 3, 5, 7, 9, each sharing two frames with the next
+    np.testing.assert_allclose(faded[[1, 2]], 0.05, atol=1e-6)
+    np.testing.assert_allclose(faded[3], (2 * 0.05 + 1 * 0.15) / 3, atol=1e-6)  # 2/3 of window 1, 1/3 of window 2
+    assert np.abs(np.diff(faded[1:])).max() < np.abs(np.diff(tiled[1:])).max() / 2
 
 
 class _NormalPush(_FrameLocal):
@@ -268,18 +322,20 @@ def test_training_can_start_from_a_checkpoint(tmp_path):
     for (name, a), b in zip(start.state_dict().items(), end.state_dict().values()):
         assert torch.equal(a, b), name
     assert extra["train"]["init"].endswith("last.safetensors")
-    # without --init the same run starts elsewhere
-    T.train(T.config_from_args(args[:1] + [str(tmp_path / "fresh")] + args[2:] + ["--lr", "0", "--seed", "3"]),
-            log=lambda *a: None)
+    # without --init the same run (same seed) starts from its own initialisation, not the checkpoint
+    T.train(T.config_from_args(args[:1] + [str(tmp_path / "fresh")] + args[2:] + ["--lr", "0"]), log=lambda *a: None)
     fresh, _ = load_model(tmp_path / "fresh" / "last.safetensors")
     assert not all(torch.equal(a, b) for a, b in zip(start.state_dict().values(), fresh.state_dict().values()))
+    # a resumed run ignores --init (here a file that no longer exists)
+    T.train(T.config_from_args(tuned[:-4] + ["--init", str(tmp_path / "gone.safetensors"), "--lr", "0"]
+                               + ["--steps", "3"]), log=lambda *a: None)
+    assert read_metadata(tmp_path / "tuned" / "last.safetensors")["extra"]["step"] == 3
     # another network is a clear error before any clip is rendered
     with pytest.raises(InputError, match="width"):
         T.train(T.config_from_args(args[:1] + [str(tmp_path / "other")] + args[2:] +
                                    ["--init", str(tmp_path / "run" / "last.safetensors"), "--net-width", "16",
                                     "--cache", str(tmp_path / "unused")]))
     assert not (tmp_path / "unused").exists()
-    assert read_metadata(tmp_path / "tuned" / "last.safetensors")["extra"]["step"] == 2
 
 
 @pytest.mark.timeout(300)
@@ -295,7 +351,8 @@ def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
 
 def test_ablation_switches_change_what_the_network_attends_to():
     """With the same (random, non-zero) weights: without global attention a frame's output depends on no
-    other frame's image; with it, it does; dropping frame attention or the reference token changes the output."""
+    other frame's image; with it, it does. Switching off frame attention or the reference token changes the
+    output (a weaker check: only that the switch is honoured)."""
     torch.manual_seed(0)
     weights = MotionNetwork(TINY).state_dict()
     weights = {k: torch.randn_like(v) * 0.2 if v.is_floating_point() else v for k, v in weights.items()}

@@ -295,7 +295,7 @@ def test_perceptual_spec():
         perceptual_from_spec("alexnet")
 
 
-def test_network_encoder_backbone_is_the_shipped_image_encoder_frozen():
+def test_network_encoder_backbone_is_the_shipped_image_encoder_frozen(tmp_path):
     from torch.autograd import gradcheck
 
     from feedforward.checkpoint import load_model
@@ -314,9 +314,18 @@ def test_network_encoder_backbone_is_the_shipped_image_encoder_frozen():
     assert float(lpips(x, x).abs().max()) == 0 and (lpips(x, y) > 0).all()
     # differentiable in the images (float64 copy, finite differences)
     backbone = ConvStackBackbone(model.image_encoder.net.double())
-    a, b = torch.rand(1, 3, 16, 16, dtype=torch.float64), torch.rand(1, 3, 16, 16, dtype=torch.float64)
+    a, b = torch.rand(1, 3, 8, 8, dtype=torch.float64), torch.rand(1, 3, 8, 8, dtype=torch.float64)
     assert gradcheck(lambda p: perceptual_distance(p, b, backbone).sum(), (a.requires_grad_(True),), eps=1e-6, atol=1e-5)
     assert RefineConfig(perceptual="network").perceptual == "network"
+    # network:PATH loads that checkpoint's encoder, not the shipped one
+    from feedforward.checkpoint import save_model
+    from feedforward.model import MotionNetwork
+
+    other = MotionNetwork(model.config)
+    save_model(tmp_path / "other.safetensors", other)
+    mine = perceptual_from_spec(f"network:{tmp_path / 'other.safetensors'}")
+    torch.testing.assert_close(mine.backbone(x)[-1], other.image_encoder.net[:-1](x))
+    assert (mine.backbone(x)[-1] - features[-1]).abs().max() > 1e-3
     with pytest.raises(InputError, match="not found"):
         RefineConfig(perceptual="network:/no/such.safetensors")
     with pytest.raises(ValueError, match="nonlinearity"):
@@ -347,8 +356,9 @@ def test_remaining_thin_modules_match_functions():
 
 
 def test_image_and_smoothness_losses_match_finite_differences():
-    """Every differentiable loss of losses.py and the perceptual distance, by torch's finite-difference
-    gradcheck in float64 (inputs away from the kinks: |x - y| > 0 for L1)."""
+    """The image and smoothness losses of losses.py (the 2D chamfer has its own gradcheck below) and the
+    perceptual distance, by torch's finite-difference gradcheck in float64 (random inputs, away from the
+    kinks of L1)."""
     from torch.autograd import gradcheck
 
     from regularizers.losses import multiscale_silhouette_loss
