@@ -66,15 +66,19 @@ def window_weights(plans: list[np.ndarray]) -> list[np.ndarray]:
 
 class MotionPredictor:
     """Inference with a network. ``window`` / ``window_stride`` override the network config's inference windows
-    (a stride below ``window - 1`` overlaps consecutive windows and cross-fades them: :func:`window_weights`)."""
+    (a stride below ``window - 1`` overlaps consecutive windows and cross-fades them: :func:`window_weights`;
+    ``window`` alone tiles, with stride ``window - 1``). The network sees a frame's position within its
+    window, so a shared frame is predicted at two temporal positions; the cross-fade blends the two."""
 
     def __init__(self, model: MotionNetwork, device: str = "cpu", seed: int = 0, window: int | None = None,
                  window_stride: int | None = None):
         self.model = model.to(device).eval()
         self.device = device
         self.seed = seed
-        self.window = window or model.config.window
-        self.window_stride = window_stride or (self.window - 1 if window else model.config.window_stride)
+        self.window = model.config.window if window is None else window
+        # a window given alone tiles (stride window - 1); neither given: the config's pair
+        self.window_stride = window_stride if window_stride is not None else (
+            model.config.window_stride if window is None else self.window - 1)
         window_plan(self.window + 1, self.window, self.window_stride)  # a bad pair is refused here
 
     @classmethod
@@ -112,7 +116,7 @@ class MotionPredictor:
         uv, _ = camera.project(torch.as_tensor(vertices, dtype=torch.float32))
         uv = torch.stack([uv[:, 0] / camera.width * 2 - 1, uv[:, 1] / camera.height * 2 - 1], dim=-1)
         video = torch.as_tensor(np.asarray(frames, np.float32)).permute(0, 3, 1, 2)
-        out = np.zeros((len(frames),) + vertices.shape, np.float32)
+        out = np.full((len(frames),) + vertices.shape, -0.0, np.float32)  # -0.0 + x is x, bit for bit
         total = np.zeros(len(frames), np.float32)
         plan = window_plan(len(frames), self.window, self.window_stride)
         windows = list(zip(plan, window_weights(plan)))

@@ -172,8 +172,9 @@ def test_windows_are_stitched_in_order():
     for window, stride in ((4, 2), (5, 1)):
         overlapped = MotionPredictor(_FrameLocal(TINY), window=window, window_stride=stride)
         np.testing.assert_allclose(overlapped.predict_normalized(frames, v, f, np.ones_like(v)), b, atol=1e-6)
-    with pytest.raises(ValueError, match="stride"):
-        MotionPredictor(_FrameLocal(TINY), window=4, window_stride=4)
+    for window, stride in ((4, 4), (4, 0), (0, None)):
+        with pytest.raises(ValueError, match="stride"):
+            MotionPredictor(_FrameLocal(TINY), window=window, window_stride=stride)
 
 
 class _WindowBias(_FrameLocal):
@@ -199,6 +200,38 @@ def test_overlapping_windows_blend_across_the_seam():
     np.testing.assert_allclose(faded[[1, 2]], 0.05, atol=1e-6)
     np.testing.assert_allclose(faded[3], (2 * 0.05 + 1 * 0.15) / 3, atol=1e-6)  # 2/3 of window 1, 1/3 of window 2
     assert np.abs(np.diff(faded[1:])).max() < np.abs(np.diff(tiled[1:])).max() / 2
+    # the same through the predictor's own window options, and with four windows sharing a frame (stride 1):
+    # frame 4 is in the windows starting at 1, 2, 3, 4 (three frames shared between neighbours), with weights
+    # min(fade in, fade out) = 1/4, min(3/4, 2/4), min(2/4, 3/4), 1/4
+    model = _WindowBias(TINY)
+    via_options = MotionPredictor(model, window=5, window_stride=2).predict_normalized(frames, v, f, np.ones_like(v))
+    np.testing.assert_allclose(via_options[:, 0, 1] - v[0, 1], faded, atol=1e-6)
+    dense = MotionPredictor(model, window=5, window_stride=1).predict_normalized(frames, v, f, np.ones_like(v))
+    w, first = np.array([1, 2, 2, 1]) / 4, np.array([1, 2, 3, 4]) / 20
+    np.testing.assert_allclose(dense[4, 0, 1] - v[0, 1], (w * first).sum() / w.sum(), atol=1e-6)
+
+
+def test_tiled_windows_give_each_windows_output_bit_for_bit():
+    """The default (stride = window - 1): each frame is its window's prediction exactly, -0.0 included."""
+    import trimesh
+
+    class Signed(_FrameLocal):
+        def forward(self, video, *rest):
+            out = super().forward(video, *rest)
+            return torch.where(out > 0, out, torch.full_like(out, -0.0))  # some exact negative zeros
+
+    s = trimesh.creation.icosphere(1, radius=0.4)
+    v, f = np.asarray(s.vertices, np.float32), np.asarray(s.faces)
+    frames = np.random.default_rng(1).random((9, 16, 16, 3)).astype(np.float32)
+    model = Signed(TINY)
+    got = MotionPredictor(model, window=4).predict_normalized(frames, v, f, np.ones_like(v))
+    assert (np.signbit(got[1:]) & (got[1:] == 0)).any()
+    for ids in window_plan(9, 4, 3):
+        with torch.no_grad():
+            uv = torch.zeros(1, len(v), 2)
+            expected = model(torch.as_tensor(frames[ids]).permute(0, 3, 1, 2)[None], None, None, None,
+                             torch.as_tensor(v)[None], None, None, uv)[0].numpy()
+        assert got[ids[1:]].tobytes() == expected[1:].tobytes()
 
 
 class _NormalPush(_FrameLocal):
