@@ -25,14 +25,19 @@ POSE_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_pose
 default (the refinement measured worse from it; docs/network.md)."""
 
 
+def check_windows(window: int, stride: int) -> None:
+    """Windows start with frame 0: a ValueError unless ``window >= 2`` and ``1 <= stride <= window - 1``."""
+    if window < 2 or not 1 <= stride <= window - 1:
+        raise ValueError(f"windows start with frame 0: need window >= 2 and 1 <= stride <= window - 1, "
+                         f"got window {window}, stride {stride}")
+
+
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:
     """Frame indices of each window: frame 0 followed by up to ``window - 1`` consecutive later frames, the
     later frames of window k starting at 1 + k ``stride``. ``stride = window - 1`` (the paper's) tiles the
     clip; a smaller stride makes consecutive windows share ``window - 1 - stride`` frames, which
     :func:`window_weights` cross-fades."""
-    if window < 2 or not 1 <= stride <= window - 1:
-        raise ValueError(f"windows start with frame 0: need window >= 2 and 1 <= stride <= window - 1, "
-                         f"got window {window}, stride {stride}")
+    check_windows(window, stride)
     if num_frames <= window:
         return [np.arange(num_frames)]
     plans, start = [], 1
@@ -79,7 +84,7 @@ class MotionPredictor:
         # a window given alone tiles (stride window - 1); neither given: the config's pair
         self.window_stride = window_stride if window_stride is not None else (
             model.config.window_stride if window is None else self.window - 1)
-        window_plan(self.window + 1, self.window, self.window_stride)  # a bad pair is refused here
+        check_windows(self.window, self.window_stride)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path = SHIPPED_CHECKPOINT, device: str = "cpu", window: int | None = None,

@@ -106,18 +106,8 @@ def static_method(case: BenchmarkCase) -> np.ndarray:
 _PREDICTORS: dict = {}
 
 
-def use_checkpoint(path: str | Path | None = None) -> None:
-    """The network that ``raw`` and the refined methods start from: ``path``, or the shipped checkpoint when
-    None. A missing or unreadable file is an :class:`InputError` here, before any case runs."""
-    from feedforward.predict import MotionPredictor
-
-    _PREDICTORS.pop("raw", None)
-    if path is not None:
-        _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(path)
-
-
 def raw_method(case: BenchmarkCase) -> np.ndarray:
-    """The feed-forward network (the shipped checkpoint, or :func:`use_checkpoint`'s) on the input view."""
+    """The feed-forward network (the shipped checkpoint, or the one :func:`run` was given) on the input view."""
     from feedforward.predict import SHIPPED_CHECKPOINT, MotionPredictor
 
     if "raw" not in _PREDICTORS:
@@ -330,9 +320,12 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise InputError(f"unknown method(s) {', '.join(unknown)}; available: {', '.join(METHODS)}")
-    previous = _PREDICTORS.get("raw")
-    use_checkpoint(checkpoint)
+    from feedforward.predict import MotionPredictor
+
+    previous = _PREDICTORS.pop("raw", None)
     try:
+        if checkpoint is not None:  # a missing or unreadable file is an InputError here, before any case runs
+            _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(checkpoint)
         return _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint)
     finally:
         _PREDICTORS.pop("raw", None)

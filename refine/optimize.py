@@ -36,7 +36,7 @@ import torch
 from regularizers.arap import ARAPLoss
 from regularizers.losses import (acceleration, laplacian_smoothness, mask_distance, multiscale_silhouette_loss, pixel_loss,
                                  prior_deviation, projected_silhouette_chamfer, ssim_loss, uniform_laplacian, velocity)
-from regularizers.perceptual import PERCEPTUAL_SPECS, perceptual_from_spec
+from regularizers.perceptual import PERCEPTUAL_SPECS, parse_perceptual_spec, perceptual_from_spec
 from render.camera import Camera
 from render.errors import InputError
 from render.io.mesh import weld
@@ -257,10 +257,10 @@ class RefineConfig:
             raise InputError(f"silhouette_blur must be comma-separated numbers, got {self.silhouette_blur!r}") from None
         if not sigmas or any(not (0 <= x <= 64) for x in sigmas):
             raise InputError(f"silhouette_blur sigmas must lie in [0, 64], got {self.silhouette_blur!r}")
-        spec = str(self.perceptual)
-        if spec not in ("filterbank", "network") and not spec.startswith(("lpips:", "network:")):
-            raise InputError(f"perceptual must be {PERCEPTUAL_SPECS}, got {spec!r}")
-        paths = spec[len("lpips:"):].split(",") if spec.startswith("lpips:") else spec.split(":", 1)[1:]
+        try:
+            _, paths = parse_perceptual_spec(str(self.perceptual))
+        except ValueError:
+            raise InputError(f"perceptual must be {PERCEPTUAL_SPECS}, got {str(self.perceptual)!r}") from None
         for path in filter(None, paths):
             if not Path(path).is_file():
                 raise InputError(f"perceptual weights not found: {path}")

@@ -193,6 +193,9 @@ class LPIPS(torch.nn.Module):
         return perceptual_distance(x, y, self.backbone, self.layer_weights)
 
 
+_NONLINEAR = (torch.nn.GELU, torch.nn.ReLU)
+
+
 class ConvStackBackbone(FeatureBackbone):
     """The activations after each nonlinearity of a frozen convolutional stack (for example the feed-forward
     network's own image encoder, :func:`network_encoder_backbone`)."""
@@ -202,7 +205,7 @@ class ConvStackBackbone(FeatureBackbone):
         self.layers = layers.eval()
         for p in self.layers.parameters():
             p.requires_grad_(False)
-        if not any(isinstance(m, (torch.nn.GELU, torch.nn.ReLU)) for m in layers):
+        if not any(isinstance(m, _NONLINEAR) for m in layers):
             raise ValueError("the convolutional stack has no nonlinearity to take features after")
 
     def train(self, mode: bool = True):
@@ -214,7 +217,7 @@ class ConvStackBackbone(FeatureBackbone):
         features, x = [], images
         for layer in self.layers:
             x = layer(x)
-            if isinstance(layer, (torch.nn.GELU, torch.nn.ReLU)):
+            if isinstance(layer, _NONLINEAR):
                 features.append(x)
         return features
 
@@ -235,16 +238,26 @@ def network_encoder_backbone(checkpoint: str | Path | None = None) -> ConvStackB
 PERCEPTUAL_SPECS = "'filterbank', 'network[:CHECKPOINT]' or 'lpips:VGG_PATH[,LIN_PATH]'"
 
 
+def parse_perceptual_spec(spec: str) -> tuple[str, list[str]]:
+    """``(kind, files)`` of a backbone spec (:func:`perceptual_from_spec`): kind ``filterbank``, ``network`` or
+    ``lpips``, and the files it names by position (``lpips``: VGG, then LIN; ``network``: the checkpoint; an
+    empty string where one is left out). An unknown spec is a ValueError."""
+    if spec in ("filterbank", "network"):
+        return spec, []
+    if spec.startswith("network:"):
+        return "network", [spec[len("network:"):]]
+    if spec.startswith("lpips:"):
+        return "lpips", spec[len("lpips:"):].split(",")
+    raise ValueError(f"unknown perceptual backbone {spec!r}: use {PERCEPTUAL_SPECS}")
+
+
 def perceptual_from_spec(spec: str | None) -> torch.nn.Module:
     """A per-image distance module [B, 3, H, W] x 2 -> [B] from a short spec: ``filterbank`` (default),
     ``network[:CHECKPOINT]`` (the feed-forward network's image encoder, default the shipped checkpoint) or
     ``lpips:VGG_PATH[,LIN_PATH]``."""
-    spec = spec or "filterbank"
-    if spec == "filterbank":
+    kind, files = parse_perceptual_spec(spec or "filterbank")
+    if kind == "filterbank":
         return LPIPS(FilterBankBackbone())
-    if spec == "network" or spec.startswith("network:"):
-        return LPIPS(network_encoder_backbone(spec[len("network:"):] or None))
-    if spec.startswith("lpips:"):
-        paths = spec[len("lpips:"):].split(",")
-        return LPIPS.from_files(paths[0], paths[1] if len(paths) > 1 and paths[1] else None)
-    raise ValueError(f"unknown perceptual backbone {spec!r}: use {PERCEPTUAL_SPECS}")
+    if kind == "network":
+        return LPIPS(network_encoder_backbone(files[0] if files and files[0] else None))
+    return LPIPS.from_files(files[0], files[1] if len(files) > 1 and files[1] else None)
