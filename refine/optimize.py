@@ -9,6 +9,7 @@ residuals). Each iteration renders a mini-batch of frames from every input view 
   + w_vel * velocity + w_acc * acceleration + w_lap * Laplacian(correction)         smoothness
   + w_prior * |frame - raw|^2                                                       feed-forward prior
   + w_depth * (correction . view ray)^2 + w_chamfer * 2D chamfer(projection, mask)  optional (off)
+  + w_centroid_depth * (mean correction . centroid's view ray)^2                   optional (off)
 
 with Adam (or VectorAdam), a cosine learning-rate schedule, a curriculum that unlocks frames in order, a divergence
 guard (a non-finite loss, or a smoothed loss that keeps rising, restores the best iterate and halves the
@@ -145,11 +146,16 @@ class RefineConfig:
     """Weight of the squared correction along each vertex's view ray, the direction one camera cannot see
     (with several views, the smallest over the views: a heuristic), measured from ``depth_reference``.
     Applies to the rendered frames."""
+    w_centroid_depth: float = 0.0
+    """Weight of the squared mean correction along the view ray through the frame's centroid (with several
+    views, the smallest over the views), measured from ``depth_reference``: the whole object coming nearer or
+    going away, which one view confuses with growing or shrinking, while parts may still move in depth
+    relative to each other. Applies to the rendered frames."""
     depth_reference: str = "raw"
-    """What the depth term measures the correction from: ``raw`` (the network's frames; the static mesh with
-    ``start=static``) or ``start`` (the
-    optimisation's starting point, with ``anchor=rest`` the node-wise rigid fits: only the optimiser's own
-    movement along the rays is penalised, not the rigid fit's)."""
+    """What the depth terms (``w_depth``, ``w_centroid_depth``) measure the correction from: ``raw`` (the
+    network's frames; the static mesh with ``start=static``) or ``start`` (the optimisation's starting point,
+    with ``anchor=rest`` the node-wise rigid fits: only the optimiser's own movement along the rays is
+    penalised, not the rigid fit's)."""
     regularized_frames: int = -1
     """Extra frames per step that get only the regularisers (ARAP, smoothness, prior), no rendering: cheap
     coverage of every frame on long clips (0: the regularisers see only the rendered mini-batch; -1, auto:
@@ -546,7 +552,7 @@ class Refiner:
         model = self.deformation_graph(raw, cfg)
         raw_t = torch.as_tensor(raw)
         depth_ref = raw_t
-        if cfg.w_depth > 0 and cfg.depth_reference == "start":
+        if (cfg.w_depth > 0 or cfg.w_centroid_depth > 0) and cfg.depth_reference == "start":
             depth_ref = torch.as_tensor(self._frames(model, raw, np.arange(num_frames)))
         groups = [{"params": [model.translation], "lr": cfg.lr}, {"params": [model.rotation], "lr": cfg.lr_rotation}]
         if model.residual is not None:
@@ -646,7 +652,7 @@ class Refiner:
         return {"silhouette": c.w_silhouette, "perceptual": c.w_perceptual, "pixel": c.w_pixel, "ssim": c.w_ssim,
                 "arap": c.w_arap, "arap_temporal": c.w_arap_temporal, "velocity": c.w_velocity,
                 "acceleration": c.w_acceleration, "laplacian": c.w_laplacian, "prior": c.w_prior,
-                "depth": c.w_depth, "chamfer": c.w_chamfer}
+                "depth": c.w_depth, "centroid_depth": c.w_centroid_depth, "chamfer": c.w_chamfer}
 
     def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int,
                     regularized: np.ndarray | None = None, depth_ref: torch.Tensor | None = None):
@@ -683,9 +689,12 @@ class Refiner:
                     uv, _ = camera.project(current)
                     chamfer.append(projected_silhouette_chamfer(uv, mask_target[bt], distance[bt]))
             terms["silhouette"] = torch.stack(sil).mean()
+            ref = (raw if depth_ref is None else depth_ref)[bt]
+            cameras = [camera for camera, *_ in targets]
             if w["depth"] > 0:
-                ref = (raw if depth_ref is None else depth_ref)[bt]
-                terms["depth"] = _along_rays(current - ref, ref, [camera for camera, *_ in targets])
+                terms["depth"] = _along_rays(current - ref, ref, cameras)
+            if w["centroid_depth"] > 0:
+                terms["centroid_depth"] = _centroid_along_rays(current - ref, ref, cameras)
             for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim), ("chamfer", chamfer)):
                 if values:
                     terms[name] = torch.stack(values).mean()
@@ -717,6 +726,13 @@ def _along_rays(correction: torch.Tensor, points: torch.Tensor, cameras: list[Ca
         ray = ray / ray.norm(dim=-1, keepdim=True).clamp_min(1e-8)
         parts.append((correction * ray).sum(-1) ** 2)
     return torch.stack(parts).min(0).values.mean()
+
+
+def _centroid_along_rays(correction: torch.Tensor, points: torch.Tensor, cameras: list[Camera]) -> torch.Tensor:
+    """Mean over the frames of the squared mean correction [B, V, 3] along the view ray through the centroid
+    of ``points`` [B, V, 3] (the smallest over the ``cameras``): zero for parts that move in depth against
+    each other, the whole depth for a uniform shift."""
+    return _along_rays(correction.mean(1, keepdim=True), points.mean(1, keepdim=True), cameras)
 
 
 def _windowed(fn, frames: torch.Tensor, ids: np.ndarray, batch: np.ndarray, order: int) -> torch.Tensor:

@@ -373,13 +373,35 @@ def test_training_can_start_from_a_checkpoint(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
+    """Two processes (torchrun, gloo) train; a run stopped and resumed ends bitwise where an uninterrupted one
+    does (each rank restores the weights, the optimiser and the step, and skips the windows it drew)."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "feedforward.train"] + _tiny_train_args(tmp_path, 3)
-    result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[1],
-                            timeout=280)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert (tmp_path / "run" / "last.safetensors").is_file()
+
+    def run(out, steps, port):
+        args = _tiny_train_args(tmp_path, steps) + ["--validate-every", "2", "--lr", "2e-3"]
+        args[1] = str(tmp_path / out)
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port),
+               "-m", "feedforward.train"] + args
+        result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[1],
+                                timeout=90)
+        assert result.returncode == 0, result.stderr[-2000:]
+        return result
+
+    run("whole", 4, 29517)
+    run("parts", 2, 29518)
+    assert "resumed at step 2" in run("parts", 4, 29519).stdout
+    whole = load_model(tmp_path / "whole" / "last.safetensors")[0].state_dict()
+    resumed = load_model(tmp_path / "parts" / "last.safetensors")[0].state_dict()
+    for name, value in whole.items():
+        torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=name)
+    # the two ranks drew different windows: a single process's run of the same steps ends elsewhere
+    args = _tiny_train_args(tmp_path, 4) + ["--validate-every", "2", "--lr", "2e-3"]
+    args[1] = str(tmp_path / "single")
+    from feedforward import train as T
+
+    T.train(T.config_from_args(args), log=lambda *a: None)
+    single = load_model(tmp_path / "single" / "last.safetensors")[0].state_dict()
+    assert not all(torch.equal(single[name], value) for name, value in whole.items())
 
 
 def test_ablation_switches_change_what_the_network_attends_to():

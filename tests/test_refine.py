@@ -181,7 +181,8 @@ def test_keyframed_graph_interpolates_and_gradchecks():
     assert torch.autograd.gradcheck(fn, (rot, trans))
 
 
-@pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}, {"w_chamfer": 1.0, "w_depth": 1.0}])
+@pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}, {"w_chamfer": 1.0, "w_depth": 1.0},
+                                     {"w_centroid_depth": 10.0}])
 def test_refine_recovers_translated_frames(options):
     """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
     (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms)."""
@@ -577,6 +578,45 @@ def test_depth_term_penalises_only_what_no_view_sees():
     assert _along_rays(along_z, points, [front, side]).item() == pytest.approx(0.0, abs=1e-10)  # the side view sees z
     corr = (torch.randn(1, 2, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda c: _along_rays(c, points.double(), [front]), (corr,))
+
+
+def test_centroid_depth_term_keeps_a_growing_object_from_coming_nearer():
+    """One view cannot tell 'nearer' from 'bigger': a sphere that grows in place is matched by moving it
+    towards the camera, unless the centroid-depth term holds the whole object's depth at the raw frames'."""
+    from render.renderer import RenderConfig, Renderer
+
+    v, f, c = _sphere(2)
+    gt = np.stack([v, v * 1.15, v * 1.25]).astype(np.float32)
+    cam = default_camera(48, 48)  # at +Z: nearer is +z
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
+    raw = np.repeat(v[None], 3, axis=0)
+    out = {}
+    for w in (0.0, 10.0):
+        cfg = RefineConfig(iters=40, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, w_perceptual=0.0,
+                           w_acceleration=0.0, w_centroid_depth=w)
+        result = Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])])
+        out[w] = (result.vertices[1:].mean(1)[:, 2], np.linalg.norm(result.vertices - gt, axis=-1)[1:].mean())
+    assert (out[0.0][0] > 0.03).all(), out  # without the term it comes nearer
+    assert (np.abs(out[10.0][0]) < 0.005).all(), out
+    assert out[10.0][1] < 0.7 * out[0.0][1], out
+
+
+def test_centroid_depth_term_penalises_only_the_whole_object_moving_in_depth():
+    from refine.optimize import _centroid_along_rays
+
+    front = default_camera(32, 32)
+    side = front.orbit(90.0)
+    points = torch.tensor([[[-0.1, 0.0, 0.0], [0.1, 0.0, 0.0]], [[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]]])
+    shift = torch.tensor([0.0, 0.0, 0.1]).expand(2, 2, 3)  # both frames: the whole object 0.1 nearer
+    opposite = torch.tensor([[[0.0, 0.0, 0.1], [0.0, 0.0, -0.1]]]).expand(2, 2, 3)  # parts against each other
+    assert _centroid_along_rays(shift, points, [front]).item() == pytest.approx(0.01, rel=1e-5)
+    assert _centroid_along_rays(opposite, points, [front]).item() == pytest.approx(0.0, abs=1e-12)
+    assert _centroid_along_rays(shift, points, [front, side]).item() == pytest.approx(0.0, abs=1e-10)
+    # per frame, then averaged: one frame shifted, one not
+    half = torch.stack([shift[0], torch.zeros(2, 3)])
+    assert _centroid_along_rays(half, points, [front]).item() == pytest.approx(0.005, rel=1e-5)
+    corr = (torch.randn(2, 2, 3, dtype=torch.float64) * 0.1).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda c: _centroid_along_rays(c, points.double(), [front]), (corr,))
 
 
 def test_depth_reference_start_measures_from_the_rigid_fit_not_the_raw_frames():
