@@ -23,7 +23,8 @@ VARIANTS = {
 
 
 def run(argv: list[str]) -> list[dict]:
-    base = config_from_args(argv)
+    base = config_from_args(argv, prog="mesh4d-ablate", description=__doc__.split("\n\n")[0].replace("\n", " ")
+                            + " Takes the training options.")
     rows = []
     for name, switches in VARIANTS.items():
         slug = name.replace(" ", "_")

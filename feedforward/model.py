@@ -20,6 +20,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from render.errors import InputError
+
+
+def check_windows(window: int, stride: int) -> None:
+    """Windows start with frame 0: a ValueError (an :class:`InputError`) unless ``window >= 2`` and
+    ``1 <= stride <= window - 1``."""
+    if window < 2 or not 1 <= stride <= window - 1:
+        raise InputError(f"windows start with frame 0: need window >= 2 and 1 <= stride <= window - 1, "
+                         f"got window {window}, stride {stride}")
+
+
+IMAGE_ENCODERS = ("conv", "dinov2")
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
@@ -75,6 +88,26 @@ class NetworkConfig:
     """Frames per inference window (each window starts with frame 0)."""
     window_stride: int = 255
     """Stride between windows."""
+
+    def __post_init__(self):
+        bounds = {"width": (1, 8192), "heads": (1, 256), "shape_tokens": (1, 4096), "shape_layers": (1, 256),
+                  "blocks": (1, 256), "points": (1, 10**6), "fourier_freqs": (1, 64), "image_size": (8, 2048),
+                  "patch": (1, 2048), "frame_pixels": (0, 16), "decode_chunk": (1, 10**7), "window": (2, 10**5),
+                  "window_stride": (1, 10**5)}
+        for name, (lo, hi) in bounds.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+                raise InputError(f"network {name} must be an integer in [{lo}, {hi}], got {value!r}")
+        if self.width % self.heads:
+            raise InputError(f"network width {self.width} is not divisible by heads {self.heads}")
+        if self.image_encoder not in IMAGE_ENCODERS:
+            raise InputError(f"network image_encoder must be one of {', '.join(IMAGE_ENCODERS)}, "
+                             f"got {self.image_encoder!r}")
+        if self.patch > self.image_size:
+            raise InputError(f"network patch {self.patch} exceeds image_size {self.image_size}")
+        if not (math.isfinite(self.frame_pixel_spacing) and self.frame_pixel_spacing > 0):
+            raise InputError(f"network frame_pixel_spacing must be positive, got {self.frame_pixel_spacing}")
+        check_windows(self.window, self.window_stride)
 
     @classmethod
     def paper(cls) -> "NetworkConfig":

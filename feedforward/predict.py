@@ -16,20 +16,13 @@ from render.camera import Camera, default_camera
 from render.io.mesh import Mesh, Normalization
 
 from .checkpoint import load_model
-from .model import MotionNetwork
+from .model import MotionNetwork, check_windows
 from .surface import interpolate, sample_surface
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_small.safetensors"
 POSE_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_pose.safetensors"
 """The network with the per-frame rigid-motion head: better raw output on the training families, not the
 default (the refinement measured worse from it; docs/network.md)."""
-
-
-def check_windows(window: int, stride: int) -> None:
-    """Windows start with frame 0: a ValueError unless ``window >= 2`` and ``1 <= stride <= window - 1``."""
-    if window < 2 or not 1 <= stride <= window - 1:
-        raise ValueError(f"windows start with frame 0: need window >= 2 and 1 <= stride <= window - 1, "
-                         f"got window {window}, stride {stride}")
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:

@@ -83,6 +83,26 @@ class TrainConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """The network."""
 
+    def __post_init__(self):
+        bounds = {"steps": (1, 10**8), "batch": (1, 4096), "warmup": (0, 10**8), "window": (2, 1024),
+                  "tracked_points": (1, 10**6), "clips": (1, 10**6), "validation_clips": (1, 10**5),
+                  "clip_size": (16, 1024), "validate_every": (1, 10**8), "seed": (0, 2**31 - 1), "workers": (0, 64)}
+        for name, (lo, hi) in bounds.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+                raise InputError(f"--{name.replace('_', '-')} must be an integer in [{lo}, {hi}], got {value!r}")
+        for name in ("lr", "weight_decay", "clip_grad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0) or (name == "clip_grad" and value == 0):
+                raise InputError(f"--{name.replace('_', '-')} must be finite and "
+                                 f"{'> 0' if name == 'clip_grad' else '>= 0'}, got {value}")
+        if not all(0 <= b < 1 for b in self.betas):
+            raise InputError(f"betas must lie in [0, 1), got {self.betas}")
+        if not self.strides or any(int(s) < 1 for s in self.strides):
+            raise InputError(f"strides must be integers >= 1, got {self.strides}")
+        if self.bf16 not in ("auto", "on", "off"):
+            raise InputError(f"--bf16 must be auto, on or off, got {self.bf16!r}")
+
 
 def lr_at(step: int, config: TrainConfig) -> float:
     if step < config.warmup:
@@ -276,17 +296,19 @@ def train(config: TrainConfig, log=print) -> Path:
 
 
 
-def _parser():
+def _parser(prog: str = "mesh4d-train", description: str | None = None):
     from render.console import OneLineParser, add_dataclass_options as _add_fields
 
-    p = OneLineParser(prog="mesh4d-train", description="Train the Motion 3-to-4 network on synthetic clips.")
+    p = OneLineParser(prog=prog, description=description or "Train the Motion 3-to-4 network on synthetic clips.")
     _add_fields(p, TrainConfig, skip=("network", "strides", "betas"))
     _add_fields(p, NetworkConfig, prefix="net-")
     return p
 
 
-def config_from_args(argv: list[str]) -> TrainConfig:
-    args = vars(_parser().parse_args(argv))
+def config_from_args(argv: list[str], prog: str = "mesh4d-train", description: str | None = None) -> TrainConfig:
+    """The training config of command-line options (``prog`` and ``description`` name the command in
+    ``--help`` and errors)."""
+    args = vars(_parser(prog, description).parse_args(argv))
     network = NetworkConfig(**{k[4:]: v for k, v in args.items() if k.startswith("net_")})
     return TrainConfig(**{k: v for k, v in args.items() if not k.startswith("net_")}, network=network)
 

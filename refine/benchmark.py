@@ -320,6 +320,10 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
     refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
     each of their rows and in the summary."""
+    if not methods:
+        raise InputError(f"no method given; available: {', '.join(METHODS)}")
+    if not 1 <= samples <= 10**7:
+        raise InputError(f"samples must lie in [1, 10000000], got {samples}")
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise InputError(f"unknown method(s) {', '.join(unknown)}; available: {', '.join(METHODS)}")
@@ -381,7 +385,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--out", default="out/benchmark", help="output folder (JSON per asset and method, plot)")
     parser.add_argument("--size", type=int, default=256, help="render size of the views")
     parser.add_argument("--samples", type=int, default=metrics.CHAMFER_SAMPLES, help="surface samples for CD")
-    parser.add_argument("--assets", default=str(DEFAULT_ASSETS_DIR), help="folder of the real assets")
+    parser.add_argument("--assets", default=None, help=f"folder of the real assets (default: {DEFAULT_ASSETS_DIR} "
+                                                       "where it exists)")
     parser.add_argument("--quick", action="store_true", help="two tiny cases (for tests)")
     parser.add_argument("--cases", default="", help="comma-separated substrings: run only the matching cases")
     parser.add_argument("--checkpoint", default=None,
@@ -389,7 +394,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
-    assets = Path(args.assets)
+    if args.assets is not None and not Path(args.assets).is_dir():
+        raise InputError(f"--assets folder not found: {args.assets}")
+    assets = Path(args.assets) if args.assets is not None else DEFAULT_ASSETS_DIR
+    if not assets.is_dir() and not args.quick:
+        make_console(args.quiet).print(f"note: no real assets at {assets}: only the procedural cases run")
     run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
         assets if assets.is_dir() else None, args.quick, args.overwrite, args.quiet,
         [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint)

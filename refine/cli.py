@@ -67,9 +67,15 @@ def _report(out: Path) -> dict:
     if not path.is_file():
         raise InputError(f"{out} has no report.json (not a refine output?)")
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        report = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"cannot read {path}: {exc}") from None
+    ok = (isinstance(report, dict) and isinstance(report.get("metrics"), dict)
+          and isinstance(report.get("timings"), dict) and isinstance(report.get("refine"), dict)
+          and "iters" in report["refine"])
+    if not ok:
+        raise InputError(f"{path} is not a refine report (it lacks metrics, timings or refine.iters)")
+    return report
 
 
 def compare(outputs: list[str]) -> dict:
@@ -106,6 +112,15 @@ def compare(outputs: list[str]) -> dict:
 
 def compare_main(argv: list[str]) -> int:
     args = build_compare_parser().parse_args(argv)
+    if args.json:  # checked before anything is read or printed
+        target = Path(args.json).absolute().resolve()
+        if target.is_dir():
+            raise InputError(f"--json {args.json} is a folder; give a file name")
+        for out in args.outputs:
+            if Path(out).absolute().resolve() in target.parents:
+                raise InputError(f"--json {args.json} lies inside the compared output {out}; write it elsewhere")
+        if not target.parent.is_dir():
+            raise InputError(f"--json {args.json}: folder {target.parent} does not exist")
     result = compare(args.outputs)
     console = make_console()
     console.print("| output | iters | input-view IoU | input-view perceptual | total s |")

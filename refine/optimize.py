@@ -223,7 +223,8 @@ class RefineConfig:
 
     def __post_init__(self):
         for name in ("iters", "frames_per_iter", "spp", "nodes", "node_neighbors", "keyframe_every", "regularized_frames",
-                     "escalate_keyframe_every", "escalate_attempts"):
+                     "escalate_keyframe_every", "escalate_attempts", "check_every", "divergence_patience",
+                     "early_stop_patience", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise InputError(f"{name} must be an integer, got {value!r}")
@@ -233,6 +234,18 @@ class RefineConfig:
             raise InputError(f"refinement size must lie in [16, 1024], got {self.size}")
         if self.frames_per_iter < 1 or self.spp < 1 or self.nodes < 1 or self.node_neighbors < 1:
             raise InputError("frames_per_iter, spp, nodes and node_neighbors must be >= 1")
+        if self.frames_per_iter > 1024 or self.spp > 1024 or self.nodes > 4096:
+            raise InputError(f"frames_per_iter and spp must be <= 1024 and nodes <= 4096, got {self.frames_per_iter}, "
+                             f"{self.spp} and {self.nodes}")
+        if self.node_neighbors > min(self.nodes, 64):
+            raise InputError(f"node_neighbors must be <= nodes and <= 64, got {self.node_neighbors} with {self.nodes} nodes")
+        if not 1 <= self.check_every <= 100_000 or self.divergence_patience < 1 or self.early_stop_patience < 0:
+            raise InputError(f"check_every must lie in [1, 100000], divergence_patience be >= 1 and early_stop_patience "
+                             f">= 0, got {self.check_every}, {self.divergence_patience} and {self.early_stop_patience}")
+        if not 0 <= self.seed < 2**31:
+            raise InputError(f"seed must lie in [0, 2^31), got {self.seed}")
+        if self.anchor not in ("rest", "raw"):
+            raise InputError(f"anchor must be 'rest' or 'raw', got {self.anchor!r}")
         if not 0 <= self.keyframe_every <= 100_000 or not 0 <= self.escalate_keyframe_every <= 100_000:
             raise InputError(f"keyframe_every and escalate_keyframe_every must be in [0, 100000], got "
                              f"{self.keyframe_every} and {self.escalate_keyframe_every}")

@@ -24,8 +24,8 @@ import numpy as np
 
 from render.camera import Camera, default_camera, load_cameras, orthogonal_views
 from render.console import make_console, progress
-from render.errors import CameraError, InputError, OutputError, VideoError
-from render.io.atomic import atomic_dir
+from render.errors import CameraError, InputError, VideoError
+from render.io.atomic import atomic_dir, check_output_dir
 from render.io.export import save_npz, write_morph_glb
 from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh
 from render.io.video import iter_frames, label as _label, write_video
@@ -331,8 +331,8 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
     rcfg = refine_config or RefineConfig()
     console = console or make_console(config.quiet)
     out = Path(config.out)
-    if out.exists() and not config.overwrite:
-        raise OutputError(f"output {out} exists; pass --overwrite to replace it")
+    inputs_used = [*videos, mesh_path, config.camera, config.checkpoint]
+    check_output_dir(out, config.overwrite, inputs_used)  # before any work: refused early, inputs never replaced
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 
@@ -448,7 +448,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
             "environment": {"python": platform.python_version(), "variant": renderer.mi.variant(),
                             "cpus": os.cpu_count()},
         }
-        with atomic_dir(out, overwrite=config.overwrite) as tmp:
+        with atomic_dir(out, overwrite=config.overwrite, inputs=inputs_used) as tmp:
             if inputs.mesh_source != "file":
                 _write_reference(tmp / "reference.ply", mesh)
             steps = ["npz", "glb"] + (["obj"] if config.export_obj else []) + (["pc2"] if config.export_pc2 else []) \

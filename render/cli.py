@@ -19,7 +19,7 @@ import numpy as np
 from .camera import Camera, default_camera, load_cameras, orthogonal_views
 from .console import OneLineParser, make_console, progress, run_cli
 from .errors import CameraError, InputError, MeshError
-from .io.atomic import atomic_dir
+from .io.atomic import atomic_dir, check_output_dir
 from .io.export import load_npz, save_npz, write_morph_glb
 from .io.gltf import GltfAsset
 from .io.mesh import MeshSequence, Normalization, load_mesh
@@ -100,6 +100,9 @@ def main(argv: list[str]) -> int:
         raise InputError(f"--spp must lie in [1, 1024], got {config.spp}")
     if not (0 < config.fps <= 240):
         raise InputError(f"--fps must lie in (0, 240], got {config.fps}")
+    if not 1 <= config.max_frames <= 100_000:
+        raise InputError(f"--max-frames must lie in [1, 100000], got {config.max_frames}")
+    check_output_dir(config.out, config.overwrite, [config.input, config.camera])  # before any work
     console = make_console(config.quiet)
     timings = {}
     t0 = time.perf_counter()
@@ -123,7 +126,7 @@ def main(argv: list[str]) -> int:
     renderer = Renderer(sequence.faces, sequence.colors, RenderConfig(spp=config.spp, variant=config.variant))
     normalized = normalization.apply(sequence.vertices)
 
-    with atomic_dir(config.out, overwrite=config.overwrite) as tmp:
+    with atomic_dir(config.out, overwrite=config.overwrite, inputs=[config.input, config.camera]) as tmp:
         t0 = time.perf_counter()
         frames = []
         with progress(console, config.quiet) as track:

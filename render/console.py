@@ -57,6 +57,10 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
     except MemoryError:
         print("error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
         return 2
+    except OSError as exc:  # a path the command cannot read or write (no such folder, permissions, disk full)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 def field_docs(cls) -> dict[str, str]:
@@ -82,7 +86,6 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls, prefix: str = ""
                           group: str | None = None, flags: bool = False) -> None:
     """One ``--option`` per dataclass field: its type from the default (None: a string; booleans take
     true/false, or with ``flags`` are ``--name/--no-name`` switches), its help from the field's docstring."""
-    as_bool = lambda text: text.lower() in ("1", "true", "yes", "on")
     docs = field_docs(cls)
     target = parser.add_argument_group(group) if group else parser
     for f in cls.__dataclass_fields__.values():
@@ -97,6 +100,16 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls, prefix: str = ""
         target.add_argument(f"--{prefix}{f.name.replace('_', '-')}", type=as_bool if kind is bool else kind,
                             default=f.default, metavar="BOOL" if kind is bool else None, dest=f"{prefix}{f.name}".replace("-", "_"),
                             help=(docs.get(f.name, "") + " (default: %(default)s)").strip())
+
+
+def as_bool(text: str) -> bool:
+    """An option's true/false word (1/0, true/false, yes/no, on/off); anything else is an argparse error."""
+    word = text.strip().lower()
+    if word in ("1", "true", "yes", "on"):
+        return True
+    if word in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
 class OneLineParser(argparse.ArgumentParser):

@@ -84,6 +84,21 @@ def test_unknown_method_is_refused(tmp_path):
     assert metrics.CHAMFER_SAMPLES == 50_000
 
 
+@pytest.mark.parametrize("argv,message", [
+    (["--methods", ""], "no method given"),
+    (["--methods", " , "], "no method given"),
+    (["--samples", "-1"], "samples"),
+    (["--assets", "/no/such/folder"], "--assets folder not found"),
+])
+def test_bad_options_are_one_line_errors(tmp_path, capsys, argv, message):
+    from render.console import run_cli
+
+    assert run_cli(B.main, argv + ["--out", str(tmp_path / "b"), "--quick", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and message in err and "\n" not in err, err
+    assert not (tmp_path / "b").exists()
+
+
 def test_refine_variants_are_valid_configs():
     """Every refinement variant of the benchmark names real RefineConfig fields with valid values."""
     from refine.optimize import RefineConfig

@@ -53,6 +53,7 @@ def test_demo_end_to_end(tmp_path):
     (["{example}", "--camera", "{badcam}"], "cannot read camera"),
     (["{example}", "--bogus"], "unrecognized"),
     (["{example}", "--max-frames", "3"], "more than 3 frames"),
+    (["{example}", "--max-frames", "-1"], "--max-frames"),
 ])
 def test_bad_input_gives_one_line_and_exit_code_2(tmp_path, args, message):
     bad = tmp_path / "bad.glb"
@@ -67,3 +68,13 @@ def test_bad_input_gives_one_line_and_exit_code_2(tmp_path, args, message):
     assert len(lines) == 1 and message in lines[0], result.stderr
     assert "Traceback" not in result.stderr
     assert not out.exists() and not list(tmp_path.glob(".out*"))
+
+
+def test_an_output_folder_holding_the_input_is_refused(tmp_path):
+    folder = tmp_path / "job"
+    folder.mkdir()
+    shutil.copy(EXAMPLE, folder / "wiggle.glb")
+    result = run(folder / "wiggle.glb", "--out", folder, "--overwrite", "--size", 32, "--spp", 1, "--quiet")
+    assert result.returncode == 2 and "holds the input" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+    assert (folder / "wiggle.glb").read_bytes() == EXAMPLE.read_bytes()

@@ -279,5 +279,16 @@ def test_mesh_container_validates():
         Mesh(np.zeros((0, 3)), f)
     with pytest.raises(MeshError, match="zero extent"):
         Normalization.fit(np.zeros((3, 3)))
+    with pytest.raises(MeshError, match="zero area"):  # every triangle on one line
+        Mesh(np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3]], np.float32), np.array([[0, 1, 2], [1, 2, 3]]))
+    Mesh(np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2], [0, 1, 0]], np.float32), np.array([[0, 1, 2], [0, 1, 3]]))
     assert Mesh(v, f).colors.shape == (5, 3)
     assert isinstance(GltfAsset, type)
+
+
+def test_a_file_without_faces_is_named_as_such(tmp_path):
+    path = tmp_path / "points.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                    "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    with pytest.raises(MeshError, match="no faces"):
+        load_mesh(path)

@@ -404,6 +404,50 @@ def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
     assert not all(torch.equal(single[name], value) for name, value in whole.items())
 
 
+@pytest.mark.parametrize("extra,message", [
+    (["--steps", "-1"], "--steps"), (["--batch", "0"], "--batch"), (["--window", "0"], "--window"),
+    (["--lr", "nan"], "--lr"), (["--clips", "0"], "--clips"), (["--workers", "-1"], "--workers"),
+    (["--bf16", "maybe"], "--bf16"), (["--resume", "maybe"], "expected true or false"),
+    (["--net-heads", "3"], "not divisible by heads"), (["--net-image-encoder", "foo"], "image_encoder"),
+    (["--net-window-stride", "300"], "windows start with frame 0"), (["--clip-size", "4"], "--clip-size"),
+])
+def test_bad_training_options_are_one_line_errors(tmp_path, capsys, extra, message):
+    """Refused while the options are read: nothing is created or rendered."""
+    from feedforward import ablate
+    from feedforward import train as T
+    from render.console import run_cli
+
+    for main in (T.main, ablate.main):
+        assert run_cli(main, _tiny_train_args(tmp_path, 2) + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error:") and message in err and "\n" not in err, err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
+
+
+def test_unwritable_training_output_is_a_one_line_error(tmp_path, capsys):
+    from feedforward import train as T
+    from render.console import run_cli
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    args = _tiny_train_args(tmp_path, 2)
+    args[1] = str(blocker / "run")  # under a file: cannot be created
+    assert run_cli(T.main, args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err, err
+    assert blocker.read_text() == "x"
+
+
+def test_ablate_help_names_the_ablation_command(capsys):
+    from feedforward import ablate
+    from render.console import run_cli
+
+    with pytest.raises(SystemExit):
+        run_cli(ablate.main, ["--help"])
+    text = capsys.readouterr().out
+    assert text.startswith("usage: mesh4d-ablate") and "Ablations" in text
+
+
 def test_ablation_switches_change_what_the_network_attends_to():
     """With the same (random, non-zero) weights: without global attention a frame's output depends on no
     other frame's image; with it, it does. Switching off frame attention or the reference token changes the

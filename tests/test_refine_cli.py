@@ -222,8 +222,15 @@ BAD = [
     (["{video}", "--mesh", "{mesh}", "--no-such-option"], "unrecognized"),
     (["{black}", "--mesh", "{mesh}"], "empty foreground"),
     (["{video}", "--mesh", "{nan_mesh}"], ""),
+    (["{video}", "--mesh", "{flat}"], "zero area"),
+    (["{video}", "--mesh", "{mesh}", "--anchor", "foo"], "anchor"),
+    (["{video}", "--mesh", "{mesh}", "--check-every", "0"], "check_every"),
+    (["{video}", "--mesh", "{mesh}", "--seed", "-1"], "seed"),
+    (["{video}", "--mesh", "{mesh}", "--node-neighbors", "1000"], "node_neighbors"),
+    (["{video}", "--mesh", "{mesh}", "--nodes", "100000"], "nodes"),
     (["compare", "{missing_dir}"], "not found"),
     (["compare", "{tmp}"], "report.json"),
+    (["compare", "{not_a_report}"], "not a refine report"),
 ]
 
 
@@ -238,8 +245,14 @@ def test_bad_input_one_line_and_exit_2(tiny, tmp_path, capsys, argv, message):
     Image.fromarray(np.zeros((SIZE, SIZE, 3), np.uint8)).save(black / "0.png")
     nan_mesh = tmp_path / "nan.obj"
     nan_mesh.write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
+    flat = tmp_path / "flat.obj"  # one triangle on a line
+    flat.write_text("v 0 0 0\nv 1 1 1\nv 2 2 2\nf 1 2 3\n")
+    not_a_report = tmp_path / "other"
+    not_a_report.mkdir()
+    (not_a_report / "report.json").write_text('{"frames": 3}')
     values = {"mesh": tiny / "ball.ply", "video": tiny / "ball.mp4", "corrupt": corrupt, "black": black,
-              "nan_mesh": nan_mesh, "missing_dir": tmp_path / "nope", "tmp": tmp_path}
+              "nan_mesh": nan_mesh, "missing_dir": tmp_path / "nope", "tmp": tmp_path, "flat": flat,
+              "not_a_report": not_a_report}
     args = [a.format(**values) for a in argv]
     out = tmp_path / "out"
     if args[0] != "compare":
@@ -252,6 +265,47 @@ def test_bad_input_one_line_and_exit_2(tiny, tmp_path, capsys, argv, message):
     assert message.lower() in err.lower()
     assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")]  # no partial output
+
+
+def test_an_output_folder_holding_an_input_is_refused_before_any_work(tiny, tmp_path, capsys, monkeypatch):
+    """--overwrite replaces OUT: an OUT that holds the video, the mesh or the camera file would delete it."""
+    folder = tmp_path / "job"
+    folder.mkdir()
+    video, mesh = folder / "ball.mp4", folder / "ball.ply"
+    video.write_bytes((tiny / "ball.mp4").read_bytes())
+    mesh.write_bytes((tiny / "ball.ply").read_bytes())
+    from refine import pipeline
+
+    monkeypatch.setattr(pipeline, "load_inputs", lambda *a, **k: pytest.fail("the inputs were read"))
+    for argv in ([str(video), "--mesh", str(tiny / "ball.ply"), "--out", str(folder)],
+                 [str(tiny / "ball.mp4"), "--mesh", str(mesh), "--out", str(folder)],
+                 [str(tiny / "ball.mp4"), "--mesh", str(mesh), "--out", str(mesh)]):
+        capsys.readouterr()
+        assert _run(argv + ["--overwrite", "--quiet", "--iters", "0"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error:") and "\n" not in err and ("holds the input" in err or "not a folder" in err), err
+    assert video.read_bytes() == (tiny / "ball.mp4").read_bytes() and mesh.is_file()
+    # an output folder beside the inputs is fine
+    monkeypatch.undo()
+    assert _run([str(video), "--mesh", str(mesh), "--out", str(folder / "out"), "--iters", "0", "--quiet",
+                 "--decode-size", str(SIZE), "--no-compare-video"]) == 0
+
+
+def test_compare_json_never_lands_in_a_compared_output(tiny, tmp_path, capsys):
+    out = tmp_path / "fast"
+    assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0",
+                 "--quiet", "--decode-size", str(SIZE), "--no-compare-video"]) == 0
+    report = (out / "report.json").read_bytes()
+    for target, message in ((out / "report.json", "inside the compared output"), (tmp_path, "is a folder"),
+                            (tmp_path / "nope" / "c.json", "does not exist")):
+        capsys.readouterr()
+        assert _run(["compare", str(out), str(out), "--json", str(target)]) == 2
+        captured = capsys.readouterr()
+        assert captured.err.strip().startswith("error:") and message in captured.err and "\n" not in captured.err.strip()
+        assert not captured.out  # refused before the table
+    assert (out / "report.json").read_bytes() == report
+    assert _run(["compare", str(out), str(out), "--json", str(tmp_path / "c.json")]) == 0
+    assert json.loads((tmp_path / "c.json").read_text())["mean_distance"] == 0.0
 
 
 def test_memory_estimate_refuses_absurd_jobs():

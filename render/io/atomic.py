@@ -7,7 +7,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 from ..errors import OutputError
 
@@ -25,6 +25,8 @@ def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Pat
     The temporary name keeps the suffix, so writers that pick a format by extension still work.
     """
     path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"cannot write {path}: it is a folder")
     if path.exists() and not overwrite:
         raise OutputError(f"{path} exists; pass overwrite to replace it")
     if not path.parent.is_dir():
@@ -41,18 +43,42 @@ def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Pat
         raise
 
 
-@contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary folder beside ``path``; it becomes ``path`` only if the block succeeds.
-
-    An existing ``path`` is kept (:class:`OutputError`) unless ``overwrite``; then it is replaced only
-    after the new folder is complete. Ctrl-C or any error leaves no partial output behind.
-    """
+def check_output_dir(path: str | os.PathLike, overwrite: bool = False,
+                     inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
+    """Refuse (:class:`OutputError`) an output folder that :func:`atomic_dir` could not or must not replace:
+    one that exists without ``overwrite``, an existing file, one that holds (or is) one of ``inputs``
+    (replacing it would delete them), or one whose nearest existing parent is not a writable folder.
+    Commands call it before their work starts. Returns the absolute path."""
     path = Path(path).absolute()
     if path.exists() and not overwrite:
         raise OutputError(f"output {path} exists; pass --overwrite to replace it")
     if path.exists() and not path.is_dir():
         raise OutputError(f"output {path} exists and is not a folder")
+    real = path.resolve()
+    for item in inputs:
+        if item is None:
+            continue
+        source = Path(item).absolute().resolve()
+        if source == real or real in source.parents:
+            raise OutputError(f"output {path} holds the input {item}; replacing it would delete it (choose another --out)")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot create output {path}: {parent} is not a writable folder")
+    return path
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike, overwrite: bool = False,
+               inputs: Iterable[str | os.PathLike | None] = ()) -> Iterator[Path]:
+    """Yield a temporary folder beside ``path``; it becomes ``path`` only if the block succeeds.
+
+    An existing ``path`` is kept (:class:`OutputError`) unless ``overwrite``; then it is replaced only
+    after the new folder is complete. Ctrl-C or any error leaves no partial output behind. A ``path`` that
+    holds one of ``inputs`` is refused (:func:`check_output_dir`).
+    """
+    path = check_output_dir(path, overwrite, inputs)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))

@@ -44,6 +44,11 @@ class Mesh:
             self.colors = np.tile(np.asarray(DEFAULT_COLOR, np.float32), (len(self.vertices), 1))
         self.colors = np.ascontiguousarray(np.clip(self.colors, 0.0, 1.0), dtype=np.float32)
         validate_mesh(self.vertices, self.faces, self.colors, self.name)
+        v = self.vertices.astype(np.float64)
+        a, b, c = v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]
+        extent = float(np.ptp(v, axis=0).max())
+        if not np.linalg.norm(np.cross(b - a, c - a), axis=1).max() > 1e-12 * extent ** 2:
+            raise MeshError(f"mesh {self.name + ': ' if self.name else ''}every face has zero area (a degenerate mesh)")
 
     @property
     def num_vertices(self) -> int:
@@ -286,8 +291,8 @@ def _load_with_trimesh(path: Path) -> Mesh:
         loaded = trimesh.load(str(path), process=False, maintain_order=True, force="mesh")
     except Exception as exc:  # trimesh raises many unrelated types on corrupt files
         raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}".rstrip(": ")) from None
-    if not isinstance(loaded, trimesh.Trimesh):
-        raise MeshError(f"cannot read mesh {path}: no triangle geometry found")
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise MeshError(f"cannot read mesh {path}: no triangle geometry found (no faces)")
     vertices = np.asarray(loaded.vertices, np.float32)
     faces = np.asarray(loaded.faces, np.int64).reshape(-1, 3)
     colors = None
