@@ -14,6 +14,7 @@ chosen for the CPU training budget, see docs/network.md).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, fields
 
 import torch
@@ -91,19 +92,19 @@ class NetworkConfig:
 
     def __post_init__(self):
         bounds = {"width": (1, 8192), "heads": (1, 256), "shape_tokens": (1, 4096), "shape_layers": (1, 256),
-                  "blocks": (1, 256), "points": (1, 10**6), "fourier_freqs": (1, 64), "image_size": (8, 2048),
+                  "blocks": (1, 256), "points": (1, 10**6), "fourier_freqs": (0, 64), "image_size": (8, 2048),
                   "patch": (1, 2048), "frame_pixels": (0, 16), "decode_chunk": (1, 10**7), "window": (2, 10**5),
                   "window_stride": (1, 10**5)}
         for name, (lo, hi) in bounds.items():
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not lo <= value <= hi:
                 raise InputError(f"network {name} must be an integer in [{lo}, {hi}], got {value!r}")
         if self.width % self.heads:
             raise InputError(f"network width {self.width} is not divisible by heads {self.heads}")
         if self.image_encoder not in IMAGE_ENCODERS:
             raise InputError(f"network image_encoder must be one of {', '.join(IMAGE_ENCODERS)}, "
                              f"got {self.image_encoder!r}")
-        if self.patch > self.image_size:
+        if self.image_encoder == "conv" and self.patch > self.image_size:
             raise InputError(f"network patch {self.patch} exceeds image_size {self.image_size}")
         if not (math.isfinite(self.frame_pixel_spacing) and self.frame_pixel_spacing > 0):
             raise InputError(f"network frame_pixel_spacing must be positive, got {self.frame_pixel_spacing}")

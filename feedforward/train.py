@@ -25,7 +25,7 @@ import torch.distributed as dist
 
 from render.camera import default_camera
 from render.errors import InputError
-from render.io.atomic import atomic_path
+from render.io.atomic import atomic_path, check_creatable
 
 from .checkpoint import load_model, load_optimizer, save_model, save_optimizer
 from .data.clips import ClipCache, ClipConfig, TrainingSample, WindowDataset, collate, training_config
@@ -216,6 +216,8 @@ def train(config: TrainConfig, log=print) -> Path:
     device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
     torch.manual_seed(config.seed)
     out = Path(config.out)
+    check_creatable(out, "--out")  # both before either is created: a bad one leaves no empty folder behind
+    check_creatable(config.cache, "--cache")
     resuming = config.resume and (out / "last.safetensors").is_file() and (out / "optimizer.safetensors").is_file()
     start = None
     if config.init and not resuming:  # checked before any clip is rendered

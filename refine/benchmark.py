@@ -31,7 +31,7 @@ from feedforward.data.procedural import AssetConfig, generate
 from render.camera import default_camera, orthogonal_views
 from render.console import OneLineParser, make_console, progress, run_cli
 from render.errors import InputError
-from render.io.atomic import atomic_dir
+from render.io.atomic import atomic_dir, check_output_dir
 from render.io.mesh import MeshSequence, Normalization
 
 REAL_CLIPS = (("Fox.glb", "Survey"), ("Fox.glb", "Walk"), ("Fox.glb", "Run"), ("Parrot.glb", None))
@@ -320,6 +320,7 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
     refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
     each of their rows and in the summary."""
+    check_output_dir(out, overwrite, [checkpoint, assets_dir])  # before any case: an OUT holding them is refused
     if not methods:
         raise InputError(f"no method given; available: {', '.join(METHODS)}")
     if not 1 <= samples <= 10**7:
@@ -350,7 +351,7 @@ def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only,
     record = _checkpoint_record(checkpoint) if checkpoint is not None else None
     console = make_console(quiet)
     rows = []
-    with atomic_dir(out, overwrite=overwrite) as tmp:
+    with atomic_dir(out, overwrite=overwrite, inputs=[checkpoint, assets_dir]) as tmp:
         builders = cases(size, assets_dir, quick, only)
         with progress(console, quiet) as track:
             for name, build in track(builders, len(builders), "benchmark"):

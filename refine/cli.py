@@ -117,8 +117,9 @@ def compare_main(argv: list[str]) -> int:
         if target.is_dir():
             raise InputError(f"--json {args.json} is a folder; give a file name")
         for out in args.outputs:
-            if Path(out).absolute().resolve() in target.parents:
-                raise InputError(f"--json {args.json} lies inside the compared output {out}; write it elsewhere")
+            if Path(out).absolute().resolve() in target.parents and target.exists():
+                raise InputError(f"--json {args.json} would replace a file of the compared output {out}; "
+                                 "give a new file name")
         if not target.parent.is_dir():
             raise InputError(f"--json {args.json}: folder {target.parent} does not exist")
     result = compare(args.outputs)

@@ -237,13 +237,13 @@ class RefineConfig:
         if self.frames_per_iter > 1024 or self.spp > 1024 or self.nodes > 4096:
             raise InputError(f"frames_per_iter and spp must be <= 1024 and nodes <= 4096, got {self.frames_per_iter}, "
                              f"{self.spp} and {self.nodes}")
-        if self.node_neighbors > min(self.nodes, 64):
-            raise InputError(f"node_neighbors must be <= nodes and <= 64, got {self.node_neighbors} with {self.nodes} nodes")
+        if self.node_neighbors > 64:  # more than the nodes is fine: the missing neighbours get zero weight
+            raise InputError(f"node_neighbors must be <= 64, got {self.node_neighbors}")
         if not 1 <= self.check_every <= 100_000 or self.divergence_patience < 1 or self.early_stop_patience < 0:
             raise InputError(f"check_every must lie in [1, 100000], divergence_patience be >= 1 and early_stop_patience "
                              f">= 0, got {self.check_every}, {self.divergence_patience} and {self.early_stop_patience}")
-        if not 0 <= self.seed < 2**31:
-            raise InputError(f"seed must lie in [0, 2^31), got {self.seed}")
+        if not 0 <= self.seed <= 2**31 - 11:  # the escalation's attempts take seed + 0..9
+            raise InputError(f"seed must lie in [0, 2^31 - 11], got {self.seed}")
         if self.anchor not in ("rest", "raw"):
             raise InputError(f"anchor must be 'rest' or 'raw', got {self.anchor!r}")
         if not 0 <= self.keyframe_every <= 100_000 or not 0 <= self.escalate_keyframe_every <= 100_000:

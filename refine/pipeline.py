@@ -29,6 +29,7 @@ from render.io.atomic import atomic_dir, check_output_dir
 from render.io.export import save_npz, write_morph_glb
 from render.io.mesh import Mesh, MeshSequence, Normalization, load_mesh
 from render.io.video import iter_frames, label as _label, write_video
+from regularizers.perceptual import parse_perceptual_spec
 
 from .align import Similarity, align_to_frame0, frame0_iou
 from .optimize import RefineConfig, Refiner, View, _resize, scaled_camera
@@ -331,7 +332,10 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
     rcfg = refine_config or RefineConfig()
     console = console or make_console(config.quiet)
     out = Path(config.out)
-    inputs_used = [*videos, mesh_path, config.camera, config.checkpoint]
+    from feedforward.predict import SHIPPED_CHECKPOINT
+
+    _, perceptual_paths = parse_perceptual_spec(str(rcfg.perceptual))
+    inputs_used = [*videos, mesh_path, config.camera, config.checkpoint or SHIPPED_CHECKPOINT, *perceptual_paths]
     check_output_dir(out, config.overwrite, inputs_used)  # before any work: refused early, inputs never replaced
     timings: dict[str, float] = {}
     clock = time.perf_counter()

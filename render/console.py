@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from contextlib import contextmanager
 from typing import Callable, Iterable, Iterator, TypeVar
@@ -10,6 +11,9 @@ from typing import Callable, Iterable, Iterator, TypeVar
 from .errors import InputError, Mesh4DError
 
 T = TypeVar("T")
+
+USER_PATH_ERRORS = (FileNotFoundError, FileExistsError, PermissionError, NotADirectoryError, IsADirectoryError)
+"""OSErrors that a command's paths cause (with a full disk or a read-only file system): one line, exit 2."""
 
 
 def make_console(quiet: bool = False):
@@ -57,8 +61,14 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
     except MemoryError:
         print("error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
         return 2
-    except OSError as exc:  # a path the command cannot read or write (no such folder, permissions, disk full)
-        where = f"{exc.filename}: " if exc.filename else ""
+    except BrokenPipeError:  # the reader of stdout went away (``| head``): nothing more to say
+        return 1
+    except OSError as exc:
+        # a path the command cannot read or write; other OSErrors (a broken install, a library that will not
+        # load) keep their traceback
+        if not isinstance(exc, USER_PATH_ERRORS) and exc.errno not in (errno.ENOSPC, errno.EROFS, errno.EDQUOT):
+            raise
+        where = "".join(f"{name}: " for name in (exc.filename, exc.filename2) if name)
         print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
 

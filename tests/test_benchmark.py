@@ -10,7 +10,7 @@ import pytest
 from feedforward import metrics
 from feedforward.data.clips import TRAIN_SEED_OFFSET
 from refine import benchmark as B
-from render.errors import InputError
+from render.errors import InputError, OutputError
 
 
 def test_evaluation_set_is_fixed_disjoint_and_covers_every_subset():
@@ -130,3 +130,13 @@ def test_refine_method_improves_the_input_view_on_a_quick_case():
     assert 0 <= row["edge_distortion"] < 1 and "stuck_traj_l2" not in row
     with pytest.raises(InputError):
         B.cases(48, None, quick=True, only=["no-such-case"])
+
+
+def test_an_output_folder_holding_the_checkpoint_is_refused(tmp_path):
+    out = tmp_path / "bench"
+    out.mkdir()
+    checkpoint = out / "net.safetensors"
+    checkpoint.write_bytes(b"weights")
+    with pytest.raises(OutputError, match="holds the input"):
+        B.run(["static"], out, quick=True, assets_dir=None, quiet=True, overwrite=True, checkpoint=checkpoint)
+    assert checkpoint.read_bytes() == b"weights"

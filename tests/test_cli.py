@@ -78,3 +78,47 @@ def test_an_output_folder_holding_the_input_is_refused(tmp_path):
     assert result.returncode == 2 and "holds the input" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
     assert (folder / "wiggle.glb").read_bytes() == EXAMPLE.read_bytes()
+
+
+def test_run_cli_turns_path_errors_into_one_line_and_keeps_other_tracebacks(capsys):
+    import errno
+
+    from render.console import run_cli
+
+    def missing(argv):
+        open("/no/such/folder/file.json")
+
+    assert run_cli(missing, []) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: /no/such/folder/file.json: No such file or directory", err
+
+    def renamed(argv):
+        raise FileExistsError(errno.EEXIST, "File exists", "a.tmp", None, "b")
+
+    assert run_cli(renamed, []) == 2
+    assert capsys.readouterr().err.strip() == "error: a.tmp: b: File exists"
+
+    def pipe(argv):
+        raise BrokenPipeError(errno.EPIPE, "Broken pipe")
+
+    assert run_cli(pipe, []) == 1 and not capsys.readouterr().err
+
+    def broken_install(argv):
+        raise OSError(errno.EIO, "Input/output error")
+
+    with pytest.raises(OSError):  # not a path the user gave: the traceback stays
+        run_cli(broken_install, [])
+
+
+def test_check_output_dir_skips_empty_inputs_and_refuses_folders_holding_them(tmp_path):
+    from render.errors import OutputError
+    from render.io.atomic import check_output_dir
+
+    assert check_output_dir(tmp_path / "out", inputs=["", None]) == tmp_path / "out"
+    (tmp_path / "in.mp4").write_bytes(b"x")
+    with pytest.raises(OutputError, match="holds the input"):
+        check_output_dir(tmp_path, overwrite=True, inputs=[tmp_path / "in.mp4"])
+    with pytest.raises(OutputError, match="not a folder"):
+        check_output_dir(tmp_path / "in.mp4", overwrite=True)
+    with pytest.raises(OutputError, match="writable folder"):
+        check_output_dir(tmp_path / "in.mp4" / "out")

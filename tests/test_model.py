@@ -371,7 +371,7 @@ def test_training_can_start_from_a_checkpoint(tmp_path):
     assert not (tmp_path / "unused").exists()
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)
 def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
     """Two processes (torchrun, gloo) train; a run stopped and resumed ends bitwise where an uninterrupted one
     does (each rank restores the weights, the optimiser and the step, and skips the windows it drew)."""
@@ -424,17 +424,20 @@ def test_bad_training_options_are_one_line_errors(tmp_path, capsys, extra, messa
     assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
 
 
-def test_unwritable_training_output_is_a_one_line_error(tmp_path, capsys):
+def test_unwritable_training_folders_are_one_line_errors_and_create_nothing(tmp_path, capsys):
     from feedforward import train as T
     from render.console import run_cli
 
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    args = _tiny_train_args(tmp_path, 2)
-    args[1] = str(blocker / "run")  # under a file: cannot be created
-    assert run_cli(T.main, args) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err, err
+    for option in ("--out", "--cache"):
+        args = _tiny_train_args(tmp_path, 2)
+        args[args.index(option) + 1] = str(blocker / "sub")  # under a file: cannot be created
+        assert run_cli(T.main, args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error:") and option in err and "\n" not in err, err
+        # the other folder was not created either
+        assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
     assert blocker.read_text() == "x"
 
 

@@ -296,7 +296,7 @@ def test_compare_json_never_lands_in_a_compared_output(tiny, tmp_path, capsys):
     assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0",
                  "--quiet", "--decode-size", str(SIZE), "--no-compare-video"]) == 0
     report = (out / "report.json").read_bytes()
-    for target, message in ((out / "report.json", "inside the compared output"), (tmp_path, "is a folder"),
+    for target, message in ((out / "report.json", "would replace a file"), (tmp_path, "is a folder"),
                             (tmp_path / "nope" / "c.json", "does not exist")):
         capsys.readouterr()
         assert _run(["compare", str(out), str(out), "--json", str(target)]) == 2
@@ -306,6 +306,7 @@ def test_compare_json_never_lands_in_a_compared_output(tiny, tmp_path, capsys):
     assert (out / "report.json").read_bytes() == report
     assert _run(["compare", str(out), str(out), "--json", str(tmp_path / "c.json")]) == 0
     assert json.loads((tmp_path / "c.json").read_text())["mean_distance"] == 0.0
+    assert _run(["compare", str(out), str(out), "--json", str(out / "compare.json")]) == 0  # a new file: fine
 
 
 def test_memory_estimate_refuses_absurd_jobs():

@@ -56,17 +56,28 @@ def check_output_dir(path: str | os.PathLike, overwrite: bool = False,
         raise OutputError(f"output {path} exists and is not a folder")
     real = path.resolve()
     for item in inputs:
-        if item is None:
+        if not item:  # None or '' (not the current folder)
             continue
         source = Path(item).absolute().resolve()
         if source == real or real in source.parents:
             raise OutputError(f"output {path} holds the input {item}; replacing it would delete it (choose another --out)")
+    check_creatable(path, "output")
+    return path
+
+
+def check_creatable(path: str | os.PathLike, what: str = "output") -> None:
+    """Refuse (:class:`OutputError`) a folder ``path`` that is a file, or that does not exist and whose nearest
+    existing parent is not a writable folder; ``what`` names it in the message (an option, for example)."""
+    path = Path(path).absolute()
+    if path.exists():
+        if not path.is_dir():
+            raise OutputError(f"{what} {path} exists and is not a folder")
+        return
     parent = path.parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"cannot create output {path}: {parent} is not a writable folder")
-    return path
+        raise OutputError(f"cannot create {what} {path}: {parent} is not a writable folder")
 
 
 @contextlib.contextmanager
