@@ -168,6 +168,7 @@ METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "refined_centroid_depth10": refine_method({"w_centroid_depth": 10.0}),
     "refined_centroid_depth100": refine_method({"w_centroid_depth": 100.0}),
     "refined_pixel1": refine_method({"w_pixel": 1.0}),
+    "refined_pixel1_first": refine_method({"w_pixel": 1.0, "escalate_w_pixel": 0.0}),
     "refined_crease20": refine_method({"crease": 20.0}),
     "refined_crease10_both": refine_method({"crease": 10.0, "escalate_crease": -1.0}),
     "refined_euclidean": _variant({"geodesic": False}),

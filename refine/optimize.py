@@ -197,6 +197,8 @@ class RefineConfig:
     escalate_w_depth: float = 0.0
     """Depth-term weight of the escalated refinement (-1: the same as ``w_depth``; default 0: the wider run
     may move in depth, which a wing flap seen from the front needs; docs/refinement.md)."""
+    escalate_w_pixel: float = -1.0
+    """Pixel-term weight of the escalated refinement (-1, the default: the same as ``w_pixel``)."""
     escalate_crease: float = 0.0
     """``crease`` of the escalated refinement (-1: the same as ``crease``; default 0: plain surface distance,
     docs/refinement.md, "Parts fused where they touch")."""
@@ -259,6 +261,8 @@ class RefineConfig:
                              f"and {self.escalate_trial_slack}")
         if not (self.escalate_w_depth == -1 or (math.isfinite(self.escalate_w_depth) and self.escalate_w_depth >= 0)):
             raise InputError(f"escalate_w_depth must be -1 (as w_depth) or finite and >= 0, got {self.escalate_w_depth}")
+        if not (self.escalate_w_pixel == -1 or (math.isfinite(self.escalate_w_pixel) and self.escalate_w_pixel >= 0)):
+            raise InputError(f"escalate_w_pixel must be -1 (as w_pixel) or finite and >= 0, got {self.escalate_w_pixel}")
         if not 1 <= self.escalate_attempts <= 10:
             raise InputError(f"escalate_attempts must lie in [1, 10], got {self.escalate_attempts}")
         if not (math.isfinite(self.crease) and 0 <= self.crease <= 1000):
@@ -305,10 +309,11 @@ class RefineConfig:
 
     def escalated(self) -> "RefineConfig":
         """The escalated (wider) run's settings: keyframed node corrections, learning rates scaled, its own
-        depth-term weight and crease factor, and no further escalation."""
+        depth-term and pixel-term weights and crease factor, and no further escalation."""
         return replace(self, keyframe_every=self.escalate_keyframe_every, lr=self.lr * self.escalate_lr_scale,
                        lr_rotation=self.lr_rotation * self.escalate_lr_scale, escalate_iou=0.0,
                        w_depth=self.w_depth if self.escalate_w_depth < 0 else self.escalate_w_depth,
+                       w_pixel=self.w_pixel if self.escalate_w_pixel < 0 else self.escalate_w_pixel,
                        crease=self.crease if self.escalate_crease < 0 else self.escalate_crease)
 
     @property
@@ -468,8 +473,8 @@ class Refiner:
             result.start, result.seconds = start_info, time.perf_counter() - start  # with the start's judgement
             return result
         iou = self._input_iou(result.vertices, views, trainable)
-        stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "crease": cfg.crease,
-                   "input_iou": iou, "kept": True}]
+        stages = [{"keyframe_every": cfg.keyframe_every, "lr_scale": 1.0, "w_depth": cfg.w_depth, "w_pixel": cfg.w_pixel,
+                   "crease": cfg.crease, "input_iou": iou, "kept": True}]
         for attempt in range(cfg.escalate_attempts if iou < cfg.escalate_iou else 0):
             # each attempt its own seed (the mini-batch order; the renderer's samples move on with its call
             # counter): which basin the wider run lands in can depend on it
@@ -496,7 +501,8 @@ class Refiner:
             iou2 = trial["input_iou"] if stopped_early else self._input_iou(second.vertices, views, trainable)
             keep = not stopped_early and iou2 >= iou + cfg.escalate_margin
             stages.append({"keyframe_every": wider.keyframe_every, "lr_scale": cfg.escalate_lr_scale,
-                           "w_depth": wider.w_depth, "crease": wider.crease, "input_iou": iou2, "kept": keep,
+                           "w_depth": wider.w_depth, "w_pixel": wider.w_pixel, "crease": wider.crease,
+                           "input_iou": iou2, "kept": keep,
                            "seed": wider.seed, **({"trial": trial} if trial else {}), "stopped_at_trial": stopped_early})
             if keep:
                 stages[0]["kept"] = False

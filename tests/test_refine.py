@@ -320,6 +320,10 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
     assert [s["w_depth"] for s in result.stages] == [0.01, 0.0]
     assert [s["crease"] for s in result.stages] == [5.0, 0.0] and sorted(refiner._graphs) == [0.0, 5.0]
     assert RefineConfig(crease=5.0, escalate_crease=-1).escalated().crease == 5.0
+    # the pixel term: the same in the wider run unless escalate_w_pixel says otherwise
+    assert RefineConfig(w_pixel=1.0).escalated().w_pixel == 1.0
+    assert RefineConfig(w_pixel=1.0, escalate_w_pixel=0.0).escalated().w_pixel == 0.0
+    assert [s["w_pixel"] for s in result.stages] == [0.0, 0.0]
     assert ["depth" in r for r in result.history] == [True] * 30 + [False] * 30
     assert result.stages[1]["input_iou"] > result.stages[0]["input_iou"]
     assert result.stages[1]["keyframe_every"] == 2 and len(result.history) == len(calls) == 60
@@ -333,6 +337,8 @@ def test_escalation_refines_again_with_more_reach_when_the_input_fit_stays_poor(
         RefineConfig(escalate_iou=1.5)
     with pytest.raises(InputError, match="escalate_w_depth"):
         RefineConfig(escalate_w_depth=-0.5)
+    with pytest.raises(InputError, match="escalate_w_pixel"):
+        RefineConfig(escalate_w_pixel=-0.5)
     with pytest.raises(InputError, match="escalate_crease"):
         RefineConfig(escalate_crease=-0.5)
     # a wider run that moves less than the first (rates x 0.01) is stopped at its trial check, not kept;
