@@ -1,6 +1,7 @@
 """Refinement speed and memory: 200 iterations on a 12-frame clip at 128 px with a 5,334-vertex mesh.
 
-    .venv/bin/python tests/benchmarks/refine_bench.py [--iters 200] [--frames 12] [--size 128]
+    .venv/bin/python tests/benchmarks/refine_bench.py [--iters 200] [--frames 12] [--size 128] \
+        [--overrides '{"w_pixel": 1.0}']
 
 The clip is a held-out procedural creature (hexapod, seed 11, walking) rendered from the front; the raw
 frames come from the shipped network. Prints the seconds of set-up (graph, weights) and of the
@@ -22,6 +23,7 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True,
                         help="RefineConfig.deterministic (default on, as in the command)")
+    parser.add_argument("--overrides", default="{}", help="other RefineConfig fields as JSON")
     args = parser.parse_args()
 
     import numpy as np
@@ -42,7 +44,8 @@ def main() -> None:
     raw = MotionPredictor.from_checkpoint().predict_normalized(video, seq.vertices[0], seq.faces, seq.colors)
     t0 = time.perf_counter()
     refiner = Refiner(seq.vertices[0], seq.faces, seq.colors, RefineConfig(iters=args.iters, size=args.size,
-                                                                         deterministic=args.deterministic))
+                                                                         deterministic=args.deterministic,
+                                                                         **json.loads(args.overrides)))
     setup = time.perf_counter() - t0
     result = refiner.refine(raw, [View(default_camera(256, 256), video, masks)])
     total = time.perf_counter() - t0
@@ -50,7 +53,7 @@ def main() -> None:
     row = {"vertices": int(seq.vertices.shape[1]), "frames": args.frames, "size": args.size, "iters": args.iters,
            "setup_s": round(setup, 2), "refine_s": round(result.seconds, 1), "total_s": round(total, 1),
            "s_per_iter": round(result.seconds / max(1, len(result.history)), 3), "peak_rss_gb": round(peak, 2),
-           "stopped": result.stopped, "deterministic": args.deterministic,
+           "stopped": result.stopped, "deterministic": args.deterministic, "overrides": json.loads(args.overrides),
            "escalation": [{"input_iou": round(st["input_iou"], 3), "kept": st["kept"]} for st in result.stages]}
     print(json.dumps(row))
 
