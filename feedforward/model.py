@@ -14,14 +14,13 @@ chosen for the CPU training budget, see docs/network.md).
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from render.errors import InputError
+from render.errors import InputError, check_integer_fields
 
 
 def check_windows(window: int, stride: int) -> None:
@@ -95,10 +94,7 @@ class NetworkConfig:
                   "blocks": (1, 256), "points": (1, 10**6), "fourier_freqs": (0, 64), "image_size": (8, 2048),
                   "patch": (1, 2048), "frame_pixels": (0, 16), "decode_chunk": (1, 10**7), "window": (2, 10**5),
                   "window_stride": (1, 10**5)}
-        for name, (lo, hi) in bounds.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not lo <= value <= hi:
-                raise InputError(f"network {name} must be an integer in [{lo}, {hi}], got {value!r}")
+        check_integer_fields(self, bounds, lambda name: f"network {name}")
         if self.width % self.heads:
             raise InputError(f"network width {self.width} is not divisible by heads {self.heads}")
         if self.image_encoder not in IMAGE_ENCODERS:

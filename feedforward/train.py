@@ -24,7 +24,7 @@ import torch
 import torch.distributed as dist
 
 from render.camera import default_camera
-from render.errors import InputError
+from render.errors import InputError, check_integer_fields
 from render.io.atomic import atomic_path, check_creatable
 
 from .checkpoint import load_model, load_optimizer, save_model, save_optimizer
@@ -87,10 +87,7 @@ class TrainConfig:
         bounds = {"steps": (1, 10**8), "batch": (1, 4096), "warmup": (0, 10**8), "window": (2, 1024),
                   "tracked_points": (1, 10**6), "clips": (1, 10**6), "validation_clips": (1, 10**5),
                   "clip_size": (16, 1024), "validate_every": (1, 10**8), "seed": (0, 2**31 - 1), "workers": (0, 64)}
-        for name, (lo, hi) in bounds.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
-                raise InputError(f"--{name.replace('_', '-')} must be an integer in [{lo}, {hi}], got {value!r}")
+        check_integer_fields(self, bounds, lambda name: f"--{name.replace('_', '-')}")
         for name in ("lr", "weight_decay", "clip_grad"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0) or (name == "clip_grad" and value == 0):

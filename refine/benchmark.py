@@ -398,11 +398,11 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.assets is not None and not Path(args.assets).is_dir():
         raise InputError(f"--assets folder not found: {args.assets}")
-    assets = Path(args.assets) if args.assets is not None else DEFAULT_ASSETS_DIR
-    if not assets.is_dir() and not args.quick:
-        make_console(args.quiet).print(f"note: no real assets at {assets}: only the procedural cases run")
+    assets = Path(args.assets) if args.assets is not None else DEFAULT_ASSETS_DIR if DEFAULT_ASSETS_DIR.is_dir() else None
+    if assets is None and not args.quick:
+        make_console(args.quiet).print(f"note: no real assets at {DEFAULT_ASSETS_DIR}: only the procedural cases run")
     run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
-        assets if assets.is_dir() else None, args.quick, args.overwrite, args.quiet,
+        assets, args.quick, args.overwrite, args.quiet,
         [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint)
     return 0
 

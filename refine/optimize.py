@@ -259,10 +259,10 @@ class RefineConfig:
         if not 0 <= self.escalate_trial <= 1 or not 0 <= self.escalate_trial_slack <= 1:
             raise InputError(f"escalate_trial and escalate_trial_slack must lie in [0, 1], got {self.escalate_trial} "
                              f"and {self.escalate_trial_slack}")
-        if not (self.escalate_w_depth == -1 or (math.isfinite(self.escalate_w_depth) and self.escalate_w_depth >= 0)):
-            raise InputError(f"escalate_w_depth must be -1 (as w_depth) or finite and >= 0, got {self.escalate_w_depth}")
-        if not (self.escalate_w_pixel == -1 or (math.isfinite(self.escalate_w_pixel) and self.escalate_w_pixel >= 0)):
-            raise InputError(f"escalate_w_pixel must be -1 (as w_pixel) or finite and >= 0, got {self.escalate_w_pixel}")
+        for own in ("w_depth", "w_pixel"):
+            value = getattr(self, f"escalate_{own}")
+            if not (value == -1 or (math.isfinite(value) and value >= 0)):
+                raise InputError(f"escalate_{own} must be -1 (as {own}) or finite and >= 0, got {value}")
         if not 1 <= self.escalate_attempts <= 10:
             raise InputError(f"escalate_attempts must lie in [1, 10], got {self.escalate_attempts}")
         if not (math.isfinite(self.crease) and 0 <= self.crease <= 1000):
@@ -310,11 +310,10 @@ class RefineConfig:
     def escalated(self) -> "RefineConfig":
         """The escalated (wider) run's settings: keyframed node corrections, learning rates scaled, its own
         depth-term and pixel-term weights and crease factor, and no further escalation."""
+        own = {name: getattr(self, name) if getattr(self, f"escalate_{name}") < 0 else getattr(self, f"escalate_{name}")
+               for name in ("w_depth", "w_pixel", "crease")}  # -1: the first run's value
         return replace(self, keyframe_every=self.escalate_keyframe_every, lr=self.lr * self.escalate_lr_scale,
-                       lr_rotation=self.lr_rotation * self.escalate_lr_scale, escalate_iou=0.0,
-                       w_depth=self.w_depth if self.escalate_w_depth < 0 else self.escalate_w_depth,
-                       w_pixel=self.w_pixel if self.escalate_w_pixel < 0 else self.escalate_w_pixel,
-                       crease=self.crease if self.escalate_crease < 0 else self.escalate_crease)
+                       lr_rotation=self.lr_rotation * self.escalate_lr_scale, escalate_iou=0.0, **own)
 
     @property
     def blur_sigmas(self) -> list[float]:

@@ -389,7 +389,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         aligned = similarity.apply(rest)
 
         # feed-forward prediction (the input view: the first video)
-        from feedforward.predict import SHIPPED_CHECKPOINT, MotionPredictor
+        from feedforward.predict import MotionPredictor
 
         predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT)
         predictor.seed = rcfg.seed
