@@ -38,6 +38,19 @@ def read_metadata(path: str | Path) -> dict:
     return {k: json.loads(v) for k, v in meta.items()}
 
 
+def checkpoint_files(path: str | Path) -> list[str]:
+    """The files a checkpoint's network reads: the checkpoint and, for a frozen DINOv2 image encoder, the
+    user's weights that its config names (``dinov2_path``); the checkpoint alone where its metadata cannot
+    be read (loading it then says why). For the output checks, which must never replace an input."""
+    files = [str(path)]
+    try:
+        config = read_metadata(path).get("config", {})
+    except Exception:
+        return files
+    dinov2 = config.get("dinov2_path") if isinstance(config, dict) else None
+    return files + [dinov2] if isinstance(dinov2, str) and dinov2 else files
+
+
 def load_model(path: str | Path, device: str = "cpu") -> tuple[MotionNetwork, dict]:
     """The network a checkpoint describes, with its weights, and the checkpoint's extra metadata."""
     path = Path(path)

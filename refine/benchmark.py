@@ -170,6 +170,8 @@ METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "refined_pixel1": refine_method({"w_pixel": 1.0}),
     "refined_pixel1_first": refine_method({"w_pixel": 1.0, "escalate_w_pixel": 0.0}),
     "refined_crease20": refine_method({"crease": 20.0}),
+    "refined_pixel1_first_crease20": refine_method({"w_pixel": 1.0, "escalate_w_pixel": 0.0, "crease": 20.0}),
+    "refined_chroma1_first": refine_method({"w_pixel": 1.0, "pixel_kind": "chroma", "escalate_w_pixel": 0.0}),
     "refined_crease10_both": refine_method({"crease": 10.0, "escalate_crease": -1.0}),
     "refined_euclidean": _variant({"geodesic": False}),
     "refined_raw_anchor": _variant({"anchor": "raw"}),
@@ -321,7 +323,11 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
     refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
     each of their rows and in the summary."""
-    check_output_dir(out, overwrite, [checkpoint, assets_dir])  # before any case: an OUT holding them is refused
+    from feedforward.checkpoint import checkpoint_files
+    from feedforward.predict import SHIPPED_CHECKPOINT
+
+    # before any case: an OUT holding the network's files or the assets is refused
+    check_output_dir(out, overwrite, [*checkpoint_files(checkpoint or SHIPPED_CHECKPOINT), assets_dir])
     if not methods:
         raise InputError(f"no method given; available: {', '.join(METHODS)}")
     if not 1 <= samples <= 10**7:

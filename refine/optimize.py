@@ -35,8 +35,9 @@ import numpy as np
 import torch
 
 from regularizers.arap import ARAPLoss
-from regularizers.losses import (acceleration, laplacian_smoothness, mask_distance, multiscale_silhouette_loss, pixel_loss,
-                                 prior_deviation, projected_silhouette_chamfer, ssim_loss, uniform_laplacian, velocity)
+from regularizers.losses import (acceleration, chromaticity_loss, laplacian_smoothness, mask_distance,
+                                 multiscale_silhouette_loss, pixel_loss, prior_deviation, projected_silhouette_chamfer,
+                                 ssim_loss, uniform_laplacian, velocity)
 from regularizers.perceptual import PERCEPTUAL_SPECS, parse_perceptual_spec, perceptual_from_spec
 from render.camera import Camera
 from render.errors import InputError
@@ -120,7 +121,12 @@ class RefineConfig:
     """Perceptual backbone: ``filterbank`` (offline default), ``network[:CHECKPOINT]`` (the feed-forward network's
     image encoder; default the shipped checkpoint) or ``lpips:VGG_PATH[,LIN_PATH]``."""
     w_pixel: float = 0.0
-    """Weight of the L1 pixel loss."""
+    """Weight of the pixel loss."""
+    pixel_kind: str = "l1"
+    """The pixel loss: ``l1`` (colour against the albedo render, which has no lighting) or ``chroma`` (L1 of
+    white-balanced chromaticity, regularizers.losses.chromaticity_loss: not biased by shading or a tinted
+    light; on shaded input better on one case of three and worse on another: docs/refinement.md, "The
+    pixel term and creases together, and shaded input")."""
     w_ssim: float = 0.0
     """Weight of the SSIM loss (kornia, (1 - SSIM) / 2)."""
     w_arap: float = 0.1
@@ -295,6 +301,8 @@ class RefineConfig:
             raise InputError(f"depth_reference must be 'raw' or 'start', got {self.depth_reference!r}")
         if self.optimizer not in ("adam", "vector_adam"):
             raise InputError(f"optimizer must be 'adam' or 'vector_adam', got {self.optimizer!r}")
+        if self.pixel_kind not in ("l1", "chroma"):
+            raise InputError(f"pixel_kind must be 'l1' or 'chroma', got {self.pixel_kind!r}")
         if self.silhouette_kind not in ("mse", "iou"):
             raise InputError(f"silhouette_kind must be 'mse' or 'iou', got {self.silhouette_kind!r}")
         for name, value in asdict(self).items():
@@ -699,7 +707,9 @@ class Refiner:
                 sil.append(multiscale_silhouette_loss(alpha, mask_target[bt], self._sigmas, cfg.silhouette_kind))
                 if w["perceptual"] > 0:
                     perc.append(self._perceptual(rgb.permute(0, 3, 1, 2), rgb_target[bt].permute(0, 3, 1, 2)).mean())
-                if w["pixel"] > 0:
+                if w["pixel"] > 0 and cfg.pixel_kind == "chroma":
+                    pix.append(chromaticity_loss(rgb, alpha, rgb_target[bt], mask_target[bt]))
+                elif w["pixel"] > 0:
                     pix.append(pixel_loss(rgb, rgb_target[bt]))
                 if w["ssim"] > 0:
                     ssim.append(ssim_loss(rgb, rgb_target[bt]))

@@ -332,10 +332,12 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
     rcfg = refine_config or RefineConfig()
     console = console or make_console(config.quiet)
     out = Path(config.out)
+    from feedforward.checkpoint import checkpoint_files
     from feedforward.predict import SHIPPED_CHECKPOINT
 
     _, perceptual_paths = parse_perceptual_spec(str(rcfg.perceptual))
-    inputs_used = [*videos, mesh_path, config.camera, config.checkpoint or SHIPPED_CHECKPOINT, *perceptual_paths]
+    inputs_used = [*videos, mesh_path, config.camera, *checkpoint_files(config.checkpoint or SHIPPED_CHECKPOINT),
+                   *perceptual_paths]
     check_output_dir(out, config.overwrite, inputs_used)  # before any work: refused early, inputs never replaced
     timings: dict[str, float] = {}
     clock = time.perf_counter()

@@ -101,6 +101,28 @@ def pixel_loss(rgb: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> tor
     raise ValueError(f"unknown pixel loss {kind!r}")
 
 
+def balanced_chromaticity(rgb: torch.Tensor, weight: torch.Tensor, eps: float = 0.05) -> torch.Tensor:
+    """Images [B, H, W, 3] (premultiplied by ``weight`` [B, H, W], the coverage) white-balanced and reduced
+    to chromaticity: each channel divided by its mean over the coverage, the colour un-premultiplied,
+    x / (x_r + x_g + x_b + eps), then multiplied by the coverage again, so that an edge pixel counts in
+    proportion to its coverage (not as a step at the first sample, which made the term fight the
+    silhouette). Invariant to a per-channel gain (the light's colour, the camera's white balance) and,
+    where bright against ``eps``, to a per-pixel brightness (the Lambertian shading of a white light);
+    background stays 0."""
+    w = weight[..., None]
+    mean = (rgb * w).sum((1, 2)) / w.sum((1, 2)).clamp_min(1e-6)  # [B, 3]
+    x = rgb / w.clamp_min(1e-2) / mean.clamp_min(1e-3)[:, None, None, :]
+    return w * x / (x.sum(-1, keepdim=True) + eps)
+
+
+def chromaticity_loss(rgb: torch.Tensor, alpha: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                      eps: float = 0.05) -> torch.Tensor:
+    """L1 between the white-balanced chromaticities (:func:`balanced_chromaticity`) of a render ``rgb``
+    [B, H, W, 3] with coverage ``alpha`` [B, H, W] and a ``target`` with its ``mask``: a colour term that
+    shading and a tinted light do not bias, unlike :func:`pixel_loss` against a render without lighting."""
+    return (balanced_chromaticity(rgb, alpha, eps) - balanced_chromaticity(target, mask, eps)).abs().mean()
+
+
 def ssim_loss(rgb: torch.Tensor, target: torch.Tensor, window: int = 7) -> torch.Tensor:
     """(1 - SSIM) / 2, kornia's SSIM with a ``window`` Gaussian window, images [B, H, W, 3]."""
     import kornia

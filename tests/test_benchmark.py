@@ -140,3 +140,30 @@ def test_an_output_folder_holding_the_checkpoint_is_refused(tmp_path):
     with pytest.raises(OutputError, match="holds the input"):
         B.run(["static"], out, quick=True, assets_dir=None, quiet=True, overwrite=True, checkpoint=checkpoint)
     assert checkpoint.read_bytes() == b"weights"
+
+
+def test_an_output_folder_holding_the_checkpoints_dinov2_weights_is_refused(tmp_path):
+    """A checkpoint with a frozen DINOv2 encoder reads the user's weights named in its config: those are
+    inputs too, in refine and in the benchmark; the checkpoint alone where its metadata is unreadable."""
+    import json
+
+    from safetensors.torch import save_file
+
+    from feedforward.checkpoint import checkpoint_files
+    from refine.pipeline import CommandConfig, run
+
+    out = tmp_path / "out"
+    out.mkdir()
+    weights = out / "dinov2.pth"
+    weights.write_bytes(b"dinov2")
+    checkpoint = tmp_path / "net.safetensors"
+    save_file({}, str(checkpoint), metadata={"config": json.dumps({"dinov2_path": str(weights)})})
+    assert checkpoint_files(checkpoint) == [str(checkpoint), str(weights)]
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"not a checkpoint")
+    assert checkpoint_files(garbage) == [str(garbage)]
+    with pytest.raises(OutputError, match="holds the input"):
+        B.run(["static"], out, quick=True, assets_dir=None, quiet=True, overwrite=True, checkpoint=checkpoint)
+    with pytest.raises(OutputError, match="holds the input"):
+        run([str(tmp_path / "clip.mp4")], None, CommandConfig(out=str(out), overwrite=True, checkpoint=str(checkpoint)))
+    assert weights.read_bytes() == b"dinov2"

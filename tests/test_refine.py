@@ -182,7 +182,7 @@ def test_keyframed_graph_interpolates_and_gradchecks():
 
 
 @pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}, {"w_chamfer": 1.0, "w_depth": 1.0},
-                                     {"w_centroid_depth": 10.0}])
+                                     {"w_centroid_depth": 10.0}, {"w_pixel": 1.0, "pixel_kind": "chroma"}])
 def test_refine_recovers_translated_frames(options):
     """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
     (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms)."""
@@ -201,7 +201,7 @@ def test_refine_recovers_translated_frames(options):
     assert after < 0.4 * before, (before, after)
     assert np.array_equal(result.vertices[0], v)  # frame 0 stays the reference
     assert len(result.history) == 40 and all(np.isfinite(h["total"]) for h in result.history)
-    terms = {"chamfer", "depth"} if "w_chamfer" in options else set()
+    terms = {"chamfer", "depth"} if "w_chamfer" in options else {"pixel"} if "w_pixel" in options else set()
     assert terms <= result.history[0].keys()  # the optional terms are really evaluated
 
 
@@ -529,6 +529,8 @@ def test_refine_config_and_input_errors():
         RefineConfig(optimizer="sgd")
     with pytest.raises(InputError):
         RefineConfig(keyframe_every=-1)
+    with pytest.raises(InputError, match="pixel_kind"):
+        RefineConfig(pixel_kind="hsv")
     for crease in (-1.0, float("nan"), 1e4):
         with pytest.raises(InputError):
             RefineConfig(crease=crease)

@@ -7,8 +7,8 @@ import trimesh
 
 from feedforward.metrics import edge_length_distortion
 from regularizers.arap import ARAPLoss, arap_energy, cotangent_weights, procrustes_rotations, uniform_weights
-from regularizers.losses import (acceleration, laplacian_smoothness, pixel_loss, prior_deviation, silhouette_loss,
-                                 ssim_loss, uniform_laplacian, velocity)
+from regularizers.losses import (acceleration, chromaticity_loss, laplacian_smoothness, pixel_loss, prior_deviation,
+                                 silhouette_loss, ssim_loss, uniform_laplacian, velocity)
 from regularizers.perceptual import (LPIPS, VGGBackbone, load_lpips_weights, load_vgg16, perceptual_distance,
                                      perceptual_from_spec)
 
@@ -220,6 +220,25 @@ def test_image_losses():
         silhouette_loss(a, b, "nope")
 
 
+def test_chromaticity_loss_ignores_shading_and_a_tinted_light_but_not_colour():
+    """A textured square against itself shaded per pixel and lit by a tinted light: the plain pixel loss
+    sees a large difference, the chromaticity loss almost none (eps damps only the darkest pixels); another
+    texture, or the square moved, it does see."""
+    g = torch.Generator().manual_seed(0)
+    mask = torch.zeros(1, 16, 16)
+    mask[:, 4:12, 4:12] = 1
+    albedo = (0.2 + 0.8 * torch.rand(1, 16, 16, 3, generator=g)) * mask[..., None]
+    shade = 0.5 + 0.5 * torch.rand(1, 16, 16, 1, generator=g)
+    lit = albedo * shade * torch.tensor([1.0, 0.85, 0.7])
+    assert float(chromaticity_loss(albedo, mask, albedo, mask)) == 0
+    assert float(pixel_loss(albedo, lit)) > 0.05
+    assert float(chromaticity_loss(albedo, mask, lit, mask)) < 0.01
+    other = (0.2 + 0.8 * torch.rand(1, 16, 16, 3, generator=g)) * mask[..., None]
+    assert float(chromaticity_loss(other, mask, lit, mask)) > 5 * float(chromaticity_loss(albedo, mask, lit, mask))
+    moved, moved_mask = torch.roll(albedo, 3, dims=2), torch.roll(mask, 3, dims=2)
+    assert float(chromaticity_loss(moved, moved_mask, lit, mask)) > 0.05
+
+
 def test_temporal_terms():
     t = torch.arange(5, dtype=torch.float64)[:, None, None] * torch.tensor([1.0, 0, 0], dtype=torch.float64)
     line = t.expand(5, 3, 3)
@@ -379,6 +398,8 @@ def test_image_and_smoothness_losses_match_finite_differences():
         "multi-scale silhouette": (lambda p: multiscale_silhouette_loss(p, b, (0.0, 1.0)), a),
         "pixel l1": (lambda p: pixel_loss(p, y), x),
         "pixel l2": (lambda p: pixel_loss(p, y, "l2"), x),
+        "chromaticity, render": (lambda p: chromaticity_loss(p, a, y, b), x),
+        "chromaticity, coverage": (lambda p: chromaticity_loss(x, p, y, b), a),
         "ssim": (lambda p: ssim_loss(p, y, 5), x),
         "velocity": (velocity, seq),
         "acceleration": (acceleration, seq),
