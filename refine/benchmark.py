@@ -98,6 +98,32 @@ def real_case(path: Path, clip: str | None, size: int, fps: float = 30.0) -> Ben
                          {"file": path.name, "clip": seq.name, "fps": fps})
 
 
+SHADING_LIGHT = np.array([-0.5, 0.7, 1.0]) / np.linalg.norm([-0.5, 0.7, 1.0])
+"""Towards the light of :func:`shade_input`, in world space (above and to the left of the input camera, which
+looks along -Z from +Z)."""
+
+
+def shade_input(case: BenchmarkCase, ambient: float = 0.3, gain=(1.0, 0.85, 0.7)) -> None:
+    """Replace the case's input view by one drawn with Lambertian shading per frame (``ambient`` + (1 -
+    ``ambient``) max(0, n . l), light :data:`SHADING_LIGHT`) and a colour ``gain`` (default a warm light),
+    which the refinement's unlit renders cannot reproduce, as in camera footage; the masks stay. Records the
+    settings in ``case.config["input_shading"]``."""
+    from render.io.mesh import vertex_normals
+    from render.renderer import RenderConfig, Renderer
+
+    gt, size, tint = case.gt, case.video.shape[1], np.asarray(gain, np.float32)
+    frames = []
+    for t in range(gt.num_frames):
+        lit = np.clip(vertex_normals(gt.vertices[t], gt.faces) @ SHADING_LIGHT, 0.0, 1.0)
+        colors = np.clip(gt.colors * (ambient + (1.0 - ambient) * lit)[:, None] * tint, 0.0, 1.0)
+        rgb, _ = Renderer(gt.faces, colors.astype(np.float32), RenderConfig(spp=4)).render_numpy(
+            gt.vertices[t], default_camera(size, size))
+        frames.append(rgb[0, 0])
+    case.video = np.stack(frames)
+    shading = {"ambient": float(ambient), "gain": [float(g) for g in np.asarray(gain, float)]}
+    case.config = {**case.config, "input_shading": shading}
+
+
 def static_method(case: BenchmarkCase) -> np.ndarray:
     """The static-mesh baseline: the reference (frame 0) repeated for every frame."""
     return np.repeat(case.gt.vertices[:1], case.gt.num_frames, axis=0)
@@ -319,15 +345,17 @@ def cases(size: int, assets_dir: Path | None, quick: bool = False,
 
 def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.CHAMFER_SAMPLES,
         assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
-        quiet: bool = False, only: list[str] | None = None, checkpoint: str | Path | None = None) -> list[dict]:
+        quiet: bool = False, only: list[str] | None = None, checkpoint: str | Path | None = None,
+        shaded: bool = False) -> list[dict]:
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
     refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
-    each of their rows and in the summary."""
+    each of their rows and in the summary; ``shaded``: the input views drawn by :func:`shade_input`."""
     from feedforward.checkpoint import checkpoint_files
     from feedforward.predict import SHIPPED_CHECKPOINT
 
     # before any case: an OUT holding the network's files or the assets is refused
-    check_output_dir(out, overwrite, [*checkpoint_files(checkpoint or SHIPPED_CHECKPOINT), assets_dir])
+    inputs = [*checkpoint_files(checkpoint or SHIPPED_CHECKPOINT), assets_dir]
+    check_output_dir(out, overwrite, inputs)
     if not methods:
         raise InputError(f"no method given; available: {', '.join(METHODS)}")
     if not 1 <= samples <= 10**7:
@@ -341,7 +369,8 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
     try:
         if checkpoint is not None:  # a missing or unreadable file is an InputError here, before any case runs
             _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(checkpoint)
-        return _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint)
+        return _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint, shaded,
+                    inputs)
     finally:
         _PREDICTORS.pop("raw", None)
         if previous is not None:
@@ -354,15 +383,18 @@ def _checkpoint_record(path: str | Path) -> dict:
     return {"path": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]}
 
 
-def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint) -> list[dict]:
+def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint, shaded,
+         inputs) -> list[dict]:
     record = _checkpoint_record(checkpoint) if checkpoint is not None else None
     console = make_console(quiet)
     rows = []
-    with atomic_dir(out, overwrite=overwrite, inputs=[checkpoint, assets_dir]) as tmp:
+    with atomic_dir(out, overwrite=overwrite, inputs=inputs) as tmp:
         builders = cases(size, assets_dir, quick, only)
         with progress(console, quiet) as track:
             for name, build in track(builders, len(builders), "benchmark"):
                 case = build()
+                if shaded:
+                    shade_input(case)
                 for method in methods:
                     t0 = time.perf_counter()
                     pred = np.asarray(METHODS[method](case), np.float32)
@@ -380,7 +412,8 @@ def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only,
                     (tmp / method / f"{case.name.replace(':', '_')}.json").write_text(json.dumps(row, indent=1))
         table = markdown_table(rows)
         (tmp / "table.md").write_text(table + "\n")
-        summary = {"rows": rows, "size": size, "samples": samples} | ({"checkpoint": record} if record else {})
+        summary = {"rows": rows, "size": size, "samples": samples, "input": "shaded" if shaded else "unlit"}
+        summary |= {"checkpoint": record} if record else {}
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
         plot(rows, tmp / "plot.png")
     print(table)
@@ -399,6 +432,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--cases", default="", help="comma-separated substrings: run only the matching cases")
     parser.add_argument("--checkpoint", default=None,
                         help="network checkpoint that raw and the refined methods start from (default: the shipped one)")
+    parser.add_argument("--shaded-input", action="store_true",
+                        help="draw the input views with Lambertian shading and a warm light (ambient 0.3, gain 1, 0.85, "
+                             "0.7) instead of unlit, as camera footage is: for judging colour terms")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -409,7 +445,7 @@ def main(argv: list[str]) -> int:
         make_console(args.quiet).print(f"note: no real assets at {DEFAULT_ASSETS_DIR}: only the procedural cases run")
     run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
         assets, args.quick, args.overwrite, args.quiet,
-        [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint)
+        [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint, args.shaded_input)
     return 0
 
 

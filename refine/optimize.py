@@ -125,7 +125,7 @@ class RefineConfig:
     pixel_kind: str = "l1"
     """The pixel loss: ``l1`` (colour against the albedo render, which has no lighting) or ``chroma`` (L1 of
     white-balanced chromaticity, regularizers.losses.chromaticity_loss: not biased by shading or a tinted
-    light; on shaded input better on one case of three and worse on another: docs/refinement.md, "The
+    light; on shaded input better on one case of four and worse on another: docs/refinement.md, "The
     pixel term and creases together, and shaded input")."""
     w_ssim: float = 0.0
     """Weight of the SSIM loss (kornia, (1 - SSIM) / 2)."""

@@ -142,6 +142,26 @@ def test_an_output_folder_holding_the_checkpoint_is_refused(tmp_path):
     assert checkpoint.read_bytes() == b"weights"
 
 
+def test_shaded_input_draws_the_input_view_lit_and_keeps_the_masks(tmp_path):
+    """--shaded-input: every input frame darker where the surface faces away from the light and tinted
+    warm, the background black, the masks unchanged; the run records it."""
+    name, build = B.cases(32, None, quick=True)[0]
+    case, plain = build(), build()
+    B.shade_input(case)
+    assert case.video.shape == plain.video.shape and np.array_equal(case.masks, plain.masks)
+    near = plain.masks > 0.01  # the object and (sample patterns differ at its edges) two pixels around it
+    for axis in (1, 2):
+        near = near | np.roll(near, 1, axis) | np.roll(near, -1, axis) | np.roll(near, 2, axis) | np.roll(near, -2, axis)
+    assert np.all(case.video[~near] == 0)
+    ratio = case.video[plain.masks > 0.99].sum(0) / plain.video[plain.masks > 0.99].sum(0)  # per channel
+    assert 0.3 < ratio[0] < 0.95 and ratio[2] < 0.75 * ratio[0]  # darker, and the blue cut by the warm gain
+    assert case.config["input_shading"] == {"ambient": 0.3, "gain": [1.0, 0.85, 0.7]}
+    out = tmp_path / "bench"
+    assert B.main(["--quick", "--shaded-input", "--methods", "static", "--cases", name, "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["input"] == "shaded" and summary["rows"][0]["config"]["input_shading"]["ambient"] == 0.3
+
+
 def test_an_output_folder_holding_the_checkpoints_dinov2_weights_is_refused(tmp_path):
     """A checkpoint with a frozen DINOv2 encoder reads the user's weights named in its config: those are
     inputs too, in refine and in the benchmark; the checkpoint alone where its metadata is unreadable."""
