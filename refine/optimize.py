@@ -4,7 +4,7 @@ Everything here lives in the reference mesh's normalised space ([-0.5, 0.5] cube
 correction model is :class:`refine.graph.DeformationGraph` (geodesic node weights plus per-vertex
 residuals). Each iteration renders a mini-batch of frames from every input view and minimises
 
-    w_sil * silhouette + w_perc * perceptual (+ w_pix * pixel, w_ssim * SSIM)        image terms
+    w_sil * silhouette + w_perc * perceptual (+ w_pix * pixel (L1 or chroma), w_ssim * SSIM)   image terms
   + w_arap * ARAP(rest -> frame) + w_arap_t * ARAP(frame t-1 -> t)                  rigidity ("ARAP rotation")
   + w_vel * velocity + w_acc * acceleration + w_lap * Laplacian(correction)         smoothness
   + w_prior * |frame - raw|^2                                                       feed-forward prior
@@ -125,7 +125,7 @@ class RefineConfig:
     pixel_kind: str = "l1"
     """The pixel loss: ``l1`` (colour against the albedo render, which has no lighting) or ``chroma`` (L1 of
     white-balanced chromaticity, regularizers.losses.chromaticity_loss: not biased by shading or a tinted
-    light; on shaded input better on one case of four and worse on another: docs/refinement.md, "The
+    light; on shaded input better on one case of four and worse on two: docs/refinement.md, "The
     pixel term and creases together, and shaded input")."""
     w_ssim: float = 0.0
     """Weight of the SSIM loss (kornia, (1 - SSIM) / 2)."""

@@ -336,8 +336,8 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
     from feedforward.predict import SHIPPED_CHECKPOINT
 
     _, perceptual_paths = parse_perceptual_spec(str(rcfg.perceptual))
-    inputs_used = [*videos, mesh_path, config.camera, *checkpoint_files(config.checkpoint or SHIPPED_CHECKPOINT),
-                   *perceptual_paths]
+    networks = [config.checkpoint or SHIPPED_CHECKPOINT, *perceptual_paths]  # lpips weights: their path alone
+    inputs_used = [*videos, mesh_path, config.camera, *(f for path in networks if path for f in checkpoint_files(path))]
     check_output_dir(out, config.overwrite, inputs_used)  # before any work: refused early, inputs never replaced
     timings: dict[str, float] = {}
     clock = time.perf_counter()

@@ -103,12 +103,14 @@ def pixel_loss(rgb: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> tor
 
 def balanced_chromaticity(rgb: torch.Tensor, weight: torch.Tensor, eps: float = 0.05) -> torch.Tensor:
     """Images [B, H, W, 3] (premultiplied by ``weight`` [B, H, W], the coverage) white-balanced and reduced
-    to chromaticity: each channel divided by its mean over the coverage, the colour un-premultiplied,
+    to chromaticity: each channel divided by its coverage-weighted mean (of the premultiplied values, so an
+    edge pixel weighs its coverage squared), the colour un-premultiplied,
     x / (x_r + x_g + x_b + eps), then multiplied by the coverage again, so that an edge pixel counts in
     proportion to its coverage (not as a step at the first sample, which made the term fight the
     silhouette). Invariant to a per-channel gain (the light's colour, the camera's white balance) and,
     where bright against ``eps``, to a per-pixel brightness (the Lambertian shading of a white light);
-    background stays 0."""
+    background stays 0. A channel whose mean is near 0 (a saturated object, a strong tint) is divided by
+    at least 1e-3, so noise in it is amplified: the term suits objects with all three channels present."""
     w = weight[..., None]
     mean = (rgb * w).sum((1, 2)) / w.sum((1, 2)).clamp_min(1e-6)  # [B, 3]
     x = rgb / w.clamp_min(1e-2) / mean.clamp_min(1e-3)[:, None, None, :]

@@ -183,7 +183,7 @@ def test_keyframed_graph_interpolates_and_gradchecks():
 
 @pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}, {"w_chamfer": 1.0, "w_depth": 1.0},
                                      {"w_centroid_depth": 10.0}, {"w_pixel": 1.0, "pixel_kind": "chroma"}])
-def test_refine_recovers_translated_frames(options):
+def test_refine_recovers_translated_frames(options, monkeypatch):
     """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
     (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms)."""
     v, f, c = _sphere(2)
@@ -195,7 +195,13 @@ def test_refine_recovers_translated_frames(options):
     raw = np.repeat(v[None], 3, axis=0)
     cfg = RefineConfig(iters=40, size=48, frames_per_iter=2, nodes=16, curriculum=0, lr=0.01, w_perceptual=0.0,
                        w_acceleration=0.0, **options)
+    import refine.optimize as optimize
+
+    calls = []  # the chromaticity term is the one evaluated when pixel_kind says so
+    chroma = optimize.chromaticity_loss
+    monkeypatch.setattr(optimize, "chromaticity_loss", lambda *a: (calls.append(1), chroma(*a))[1])
     result = Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])])
+    assert bool(calls) == (options.get("pixel_kind") == "chroma")
     before = np.linalg.norm(raw - gt, axis=-1)[1:].mean()
     after = np.linalg.norm(result.vertices - gt, axis=-1)[1:].mean()
     assert after < 0.4 * before, (before, after)

@@ -231,12 +231,33 @@ def test_chromaticity_loss_ignores_shading_and_a_tinted_light_but_not_colour():
     shade = 0.5 + 0.5 * torch.rand(1, 16, 16, 1, generator=g)
     lit = albedo * shade * torch.tensor([1.0, 0.85, 0.7])
     assert float(chromaticity_loss(albedo, mask, albedo, mask)) == 0
+    tinted = albedo * torch.tensor([1.0, 0.85, 0.7])
+    assert float(chromaticity_loss(albedo, mask, tinted, mask)) < 1e-5  # a gain per channel: none
     assert float(pixel_loss(albedo, lit)) > 0.05
-    assert float(chromaticity_loss(albedo, mask, lit, mask)) < 0.01
+    assert float(chromaticity_loss(albedo, mask, lit, mask)) < 2e-3
     other = (0.2 + 0.8 * torch.rand(1, 16, 16, 3, generator=g)) * mask[..., None]
     assert float(chromaticity_loss(other, mask, lit, mask)) > 5 * float(chromaticity_loss(albedo, mask, lit, mask))
     moved, moved_mask = torch.roll(albedo, 3, dims=2), torch.roll(mask, 3, dims=2)
     assert float(chromaticity_loss(moved, moved_mask, lit, mask)) > 0.05
+
+
+def test_chromaticity_counts_an_edge_pixel_in_proportion_to_its_coverage():
+    """A pixel of colour c at coverage a (premultiplied: a c) gives a times the chromaticity of c, and the
+    gradient along the coverage stays bounded as a goes to 0: a ramp, not a step at the first sample."""
+    from regularizers.losses import balanced_chromaticity
+
+    colour = torch.tensor([0.6, 0.3, 0.1])
+    mask = torch.ones(1, 4, 4)
+    full = balanced_chromaticity(colour.expand(1, 4, 4, 3), mask)[0, 0, 0]
+    for a in (0.5, 0.1, 0.02):
+        coverage = mask.clone()
+        coverage[0, 0, 0] = a
+        out = balanced_chromaticity(colour * coverage[..., None], coverage)
+        assert torch.allclose(out[0, 0, 0], a * full, rtol=0.05), (a, out[0, 0, 0], full)
+    edge = torch.tensor(0.02, requires_grad=True)
+    coverage = torch.cat([edge.reshape(1), torch.ones(15)]).reshape(1, 4, 4)
+    balanced_chromaticity(colour * coverage[..., None], coverage)[0, 0, 0].sum().backward()
+    assert abs(float(edge.grad)) < 2.0  # about the chromaticity's sum (< 1); the step gave about 1 / eps
 
 
 def test_temporal_terms():
@@ -398,8 +419,8 @@ def test_image_and_smoothness_losses_match_finite_differences():
         "multi-scale silhouette": (lambda p: multiscale_silhouette_loss(p, b, (0.0, 1.0)), a),
         "pixel l1": (lambda p: pixel_loss(p, y), x),
         "pixel l2": (lambda p: pixel_loss(p, y, "l2"), x),
-        "chromaticity, render": (lambda p: chromaticity_loss(p, a, y, b), x),
-        "chromaticity, coverage": (lambda p: chromaticity_loss(x, p, y, b), a),
+        "chromaticity, render": (lambda p: chromaticity_loss(p * a[:1, ..., None], a[:1], y, b[:1]), x),
+        "chromaticity, coverage": (lambda p: chromaticity_loss(x * p[..., None], p, y, b[:1]), a[:1]),
         "ssim": (lambda p: ssim_loss(p, y, 5), x),
         "velocity": (velocity, seq),
         "acceleration": (acceleration, seq),
