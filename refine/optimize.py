@@ -707,10 +707,9 @@ class Refiner:
                 sil.append(multiscale_silhouette_loss(alpha, mask_target[bt], self._sigmas, cfg.silhouette_kind))
                 if w["perceptual"] > 0:
                     perc.append(self._perceptual(rgb.permute(0, 3, 1, 2), rgb_target[bt].permute(0, 3, 1, 2)).mean())
-                if w["pixel"] > 0 and cfg.pixel_kind == "chroma":
-                    pix.append(chromaticity_loss(rgb, alpha, rgb_target[bt], mask_target[bt]))
-                elif w["pixel"] > 0:
-                    pix.append(pixel_loss(rgb, rgb_target[bt]))
+                if w["pixel"] > 0:
+                    pix.append(chromaticity_loss(rgb, alpha, rgb_target[bt], mask_target[bt])
+                               if cfg.pixel_kind == "chroma" else pixel_loss(rgb, rgb_target[bt]))
                 if w["ssim"] > 0:
                     ssim.append(ssim_loss(rgb, rgb_target[bt]))
                 if w["chamfer"] > 0:
