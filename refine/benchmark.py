@@ -168,36 +168,42 @@ def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np
 _KEY4_X4 = {"keyframe_every": 4, "lr": 0.01, "lr_rotation": 0.05}
 """Keyframed corrections with the old learning rates (docs/refinement.md, "More optimisation power")."""
 
+def _plain(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
+    """A variant measured before crease 20 became the default (2026-12-15): the plain geodesic graph."""
+    return refine_method({"crease": 0.0, **overrides})
+
+
 def _variant(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
     """A measured variant: the escalation off (the variants were measured before it became the default,
-    and escalating an already wider variant would widen it twice)."""
-    return refine_method({"escalate_iou": 0.0, **overrides})
+    and escalating an already wider variant would widen it twice) and the plain graph (before the crease)."""
+    return _plain({"escalate_iou": 0.0, **overrides})
 
 
 METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "static": static_method, "raw": raw_method, "refined": refine_method(),
+    "refined_plain": _plain({}),
     "refined_no_escalation": _variant({}),
-    "refined_start_auto": refine_method({"start": "auto"}),
-    "refined_size256": refine_method({"size": 256}),
-    "refined_size256_start_auto": refine_method({"size": 256, "start": "auto"}),
-    "refined_nodes64_start_auto": refine_method({"nodes": 64, "start": "auto"}),
-    "refined_blur0": refine_method({"silhouette_blur": "0"}),
-    "refined_blur02": refine_method({"silhouette_blur": "0,2"}),
-    "refined_blur0_start_static": refine_method({"silhouette_blur": "0", "start": "static"}),
-    "refined_arap003": refine_method({"w_arap": 0.03}),
-    "refined_arap001": refine_method({"w_arap": 0.01}),
-    "refined_arap_robust002": refine_method({"arap_robust": 0.02}),
-    "refined_arap_robust01": refine_method({"arap_robust": 0.1}),
-    "refined_depth10": refine_method({"w_depth": 10.0}),
-    "refined_depth1": refine_method({"w_depth": 1.0}),
-    "refined_depth10_start": refine_method({"w_depth": 10.0, "depth_reference": "start"}),
-    "refined_centroid_depth10": refine_method({"w_centroid_depth": 10.0}),
-    "refined_centroid_depth100": refine_method({"w_centroid_depth": 100.0}),
-    "refined_pixel1": refine_method({"w_pixel": 1.0}),
-    "refined_pixel1_first": refine_method({"w_pixel": 1.0, "escalate_w_pixel": 0.0}),
+    "refined_start_auto": _plain({"start": "auto"}),
+    "refined_size256": _plain({"size": 256}),
+    "refined_size256_start_auto": _plain({"size": 256, "start": "auto"}),
+    "refined_nodes64_start_auto": _plain({"nodes": 64, "start": "auto"}),
+    "refined_blur0": _plain({"silhouette_blur": "0"}),
+    "refined_blur02": _plain({"silhouette_blur": "0,2"}),
+    "refined_blur0_start_static": _plain({"silhouette_blur": "0", "start": "static"}),
+    "refined_arap003": _plain({"w_arap": 0.03}),
+    "refined_arap001": _plain({"w_arap": 0.01}),
+    "refined_arap_robust002": _plain({"arap_robust": 0.02}),
+    "refined_arap_robust01": _plain({"arap_robust": 0.1}),
+    "refined_depth10": _plain({"w_depth": 10.0}),
+    "refined_depth1": _plain({"w_depth": 1.0}),
+    "refined_depth10_start": _plain({"w_depth": 10.0, "depth_reference": "start"}),
+    "refined_centroid_depth10": _plain({"w_centroid_depth": 10.0}),
+    "refined_centroid_depth100": _plain({"w_centroid_depth": 100.0}),
+    "refined_pixel1": _plain({"w_pixel": 1.0}),
+    "refined_pixel1_first": _plain({"w_pixel": 1.0, "escalate_w_pixel": 0.0}),
     "refined_crease20": refine_method({"crease": 20.0}),
     "refined_pixel1_first_crease20": refine_method({"w_pixel": 1.0, "escalate_w_pixel": 0.0, "crease": 20.0}),
-    "refined_chroma1_first": refine_method({"w_pixel": 1.0, "pixel_kind": "chroma", "escalate_w_pixel": 0.0}),
+    "refined_chroma1_first": _plain({"w_pixel": 1.0, "pixel_kind": "chroma", "escalate_w_pixel": 0.0}),
     "refined_crease10_both": refine_method({"crease": 10.0, "escalate_crease": -1.0}),
     "refined_euclidean": _variant({"geodesic": False}),
     "refined_raw_anchor": _variant({"anchor": "raw"}),

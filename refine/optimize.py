@@ -86,11 +86,12 @@ class RefineConfig:
     """Nodes driving each vertex."""
     geodesic: bool = True
     """Geodesic (surface) node weights; False: Euclidean (ties parts that touch at rest)."""
-    crease: float = 0.0
+    crease: float = 20.0
     """Geodesic distances of the first run's graph lengthened across concave creases by the factor
     1 + crease * (the valley's dihedral angle, radians), so that a part meshed together with another where
     they touch (an arm fused to the torso) takes its weights from its own nodes (refine.graph.edge_graph);
-    0: plain surface distance (docs/refinement.md, "Parts fused where they touch")."""
+    0: plain surface distance, the default before 2026-12-15 (docs/refinement.md, "Parts fused where they
+    touch" and "Crease 20, the default")."""
     residuals: bool = True
     """Per-vertex residuals on top of the graph."""
     keyframe_every: int = 0
