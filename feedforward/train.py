@@ -67,6 +67,10 @@ class TrainConfig:
     """Clip cache folder."""
     clip_size: int = 128
     """Rendered size of cached training clips."""
+    shading: float = 0.0
+    """Probability that a training window's input frames are drawn with a random Lambertian light and light
+    colour (feedforward.data.clips.shade_frames; the clips are then cached with their normals, under other
+    names). Validation stays unlit."""
     validate_every: int = 250
     """Steps between validations and checkpoints."""
     seed: int = 0
@@ -93,6 +97,8 @@ class TrainConfig:
             if not (math.isfinite(value) and value >= 0) or (name == "clip_grad" and value == 0):
                 raise InputError(f"--{name.replace('_', '-')} must be finite and "
                                  f"{'> 0' if name == 'clip_grad' else '>= 0'}, got {value}")
+        if not (math.isfinite(self.shading) and 0 <= self.shading <= 1):
+            raise InputError(f"--shading must lie in [0, 1], got {self.shading}")
         if not all(0 <= b < 1 for b in self.betas):
             raise InputError(f"betas must lie in [0, 1), got {self.betas}")
         if not self.strides or any(int(s) < 1 for s in self.strides):
@@ -221,7 +227,7 @@ def train(config: TrainConfig, log=print) -> Path:
         start, _ = load_model(config.init, device=str(device))
         _check_same_network(start.config, config.network, config.init)
     out.mkdir(parents=True, exist_ok=True)
-    cache = ClipCache(config.cache, ClipConfig(size=config.clip_size, views=1))
+    cache = ClipCache(config.cache, ClipConfig(size=config.clip_size, views=1, normals=config.shading > 0))
     # every rank renders its share of the cache first, then all of them see every clip
     for i in range(rank, config.clips, world):
         cache.get(training_config(i))
@@ -247,7 +253,7 @@ def train(config: TrainConfig, log=print) -> Path:
         log(f"initialised from {config.init}")
     ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     dataset = WindowDataset(paths, points=config.tracked_points, length=config.window, strides=config.strides,
-                            samples_per_clip=10_000, seed=config.seed + 7919 * rank)
+                            samples_per_clip=10_000, seed=config.seed + 7919 * rank, shading=config.shading)
     # a resumed run skips the windows the steps before it drew, so it sees what an uninterrupted run would
     sampler = _Skip(torch.utils.data.RandomSampler(dataset, replacement=True, num_samples=10**9,
                                                    generator=torch.Generator().manual_seed(config.seed + rank)),

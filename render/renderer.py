@@ -188,15 +188,24 @@ class Renderer:
 
     def render_numpy(self, vertices: np.ndarray, cameras: Camera | Sequence[Camera],
                      spp: int | None = None, seed: int | None = None,
-                     _keep_last_for_backward: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     _keep_last_for_backward: bool = False,
+                     colors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Forward-only fast path (data generation). Shape: vertices [T, V, 3] or [V, 3] ->
         (rgb [T, C, H, W, 3], alpha [T, C, H, W]) float32 numpy arrays. A fixed ``seed`` gives the
-        same sample pattern on every call (finite differences need that)."""
+        same sample pattern on every call (finite differences need that). ``colors`` [T, V, 3] (or [V, 3]): vertex
+        colours per frame for this call (non-negative; e.g. encoded normals), in place of the renderer's."""
         vertices = np.asarray(vertices, np.float32)
         if vertices.ndim == 2:
             vertices = vertices[None]
         cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
         self._check(vertices)
+        if colors is not None:
+            colors = np.asarray(colors, np.float32)
+            colors = colors[None] if colors.ndim == 2 else colors
+            if colors.shape != vertices.shape:
+                raise InputError(f"colors must have the vertices' shape {tuple(vertices.shape)}, got {colors.shape}")
+            if not (np.isfinite(colors).all() and (colors >= 0).all()):
+                raise InputError("colors must be finite and non-negative")
         backend.set_threads(self.config.threads)
         state = self._ensure(cameras)
         w, h = state.size
@@ -207,6 +216,9 @@ class Renderer:
             # The backward replays frames last to first; leaving the last frame in the scene with
             # gradients enabled saves it one geometry update.
             self._set_positions(state, frame, grad=_keep_last_for_backward and t == len(vertices) - 1)
+            if colors is not None:
+                state.params[_COLORS] = self.mi.Float(np.ascontiguousarray(colors[t]).ravel())
+                state.params.update()
             with self.dr.suspend_grad():
                 for c, camera in enumerate(cameras):
                     self._set_camera(state, camera)
@@ -216,6 +228,8 @@ class Renderer:
         # Zero-area triangles (marching-cubes slivers, collapsed faces during optimisation) give NaN
         # shading frames inside Mitsuba; such samples carry no coverage, so they count as background.
         out = np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+        if colors is not None:  # the renderer's own colours back for later calls
+            self._set_colors(state, white=False)
         return np.clip(out[..., :3], 0.0, None), np.clip(out[..., 3], 0.0, 1.0)
 
     def render(self, vertices: torch.Tensor, cameras: Camera | Sequence[Camera]) -> RenderOutput:

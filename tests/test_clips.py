@@ -87,3 +87,58 @@ def test_training_split_excludes_held_out_families():
         config = C.training_config(i)
         assert config.family not in HELD_OUT_SHAPES and config.motion not in HELD_OUT_MOTIONS
         assert config.seed >= C.TRAIN_SEED_OFFSET
+
+
+def test_normals_are_rendered_and_decoded_for_shading(tmp_path):
+    """A sphere in front of the camera: its decoded normal points at the camera in the middle and to the
+    side at the side; a light along the normal leaves a pixel's colour times the gain, one behind it leaves
+    the ambient part, and the background stays black."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(3, radius=0.4)
+    from feedforward.data.procedural import ProceduralAsset
+    from render.io.mesh import MeshSequence
+
+    v = len(sphere.vertices)
+    seq = MeshSequence(np.repeat(np.asarray(sphere.vertices, np.float32)[None], 3, axis=0),
+                       np.asarray(sphere.faces, np.int32), 24.0, np.full((v, 3), 0.8, np.float32))
+    asset = ProceduralAsset(AssetConfig(9, "blob", "wave", 3), seq, np.zeros(v, np.int64), np.zeros(v, bool), ["body"])
+    plain = C.render_clip(asset, C.ClipConfig(size=48, views=1))
+    clip = C.render_clip(asset, C.ClipConfig(size=48, views=1, normals=True))
+    assert plain.normals is None and clip.normals.shape == (3, 48, 48, 3) and clip.normals.dtype == np.uint8
+    np.testing.assert_array_equal(plain.frames, clip.frames)  # the frames do not depend on the normals pass
+    mask, frame = clip.masks[0, 0], clip.frames[0, 0]
+    ys, xs = np.nonzero(mask == 255)
+    cy, cx = int(np.round(ys.mean())), int(np.round(xs.mean()))
+    decode = lambda y, x: clip.normals[0, y, x] / 255.0 * 2 - 1
+    assert decode(cy, cx)[2] > 0.95  # facing the camera (+Z)
+    right = xs.max() - 2  # near the silhouette's right edge, still fully covered
+    assert decode(cy, right)[0] > 0.6 and abs(decode(cy, right)[1]) < 0.2
+    gain = np.array([1.0, 0.8, 0.6])
+    facing = C.shade_frames(frame, clip.normals[0], mask, light=np.array([0, 0, 1.0]), ambient=0.2, gain=gain)
+    np.testing.assert_allclose(facing[cy, cx], frame[cy, cx] * gain, atol=0.02 * 255)
+    behind = C.shade_frames(frame, clip.normals[0], mask, light=np.array([0, 0, -1.0]), ambient=0.2, gain=gain)
+    np.testing.assert_allclose(behind[cy, cx], frame[cy, cx] * 0.2 * gain, atol=2)
+    assert (facing[mask == 0] == 0).all() and facing[cy, right, 0] < facing[cy, cx, 0]  # the side is darker
+
+
+def test_shading_augmentation_changes_only_the_frames(tmp_path, asset):
+    cache = C.ClipCache(tmp_path, C.ClipConfig(size=32, views=1, normals=True))
+    config = AssetConfig(9, "biped", "walk", 10, resolution=36)
+    path = cache.get(config)
+    assert path.name.endswith("-n") and path != C.ClipCache(tmp_path, C.ClipConfig(size=32, views=1)).path(config)
+    assert C.ClipCache.load(path)["normals"].shape == (10, 32, 32, 3)
+    unlit, lit = (C.WindowDataset([path], points=64, length=4, shading=p)[0] for p in (0.0, 1.0))
+    torch.testing.assert_close(unlit.points, lit.points)
+    torch.testing.assert_close(unlit.masks, lit.masks)
+    assert not torch.equal(unlit.video, lit.video)
+    assert (lit.video.sum(1)[unlit.masks == 0] == 0).all()  # black stays black
+    lights = [C.random_shading(np.random.default_rng(i)) for i in range(50)]
+    assert all(s["light"][2] > 0.25 and 0.15 <= s["ambient"] <= 0.5 and s["gain"].max() == 1 for s in lights)
+    plain = C.ClipCache(tmp_path / "plain", C.ClipConfig(size=32, views=1)).get(config)
+    assert C.ClipCache.load(plain)["normals"] is None
+    with pytest.raises(C.InputError, match="normals"):
+        C.WindowDataset([plain], points=64, length=4, shading=0.5)[0]
+    stream = C.StreamingClips(points=16, length=3, clip_config=C.ClipConfig(size=24, views=1), frames=(4, 6),
+                              shading=1.0)
+    assert next(iter(stream)).video.shape == (3, 3, 24, 24)

@@ -337,6 +337,18 @@ def test_a_resumed_run_ends_where_an_uninterrupted_one_does(tmp_path):
         torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=name)
 
 
+def test_training_with_shading_augmentation_caches_normals_and_records_it(tmp_path):
+    """``--shading``: the training clips are cached with their normals (under other names); the validation
+    clips too, whose frames are the plain cache's; the probability is in the checkpoint's metadata."""
+    from feedforward import train as T
+
+    T.train(T.config_from_args(_tiny_train_args(tmp_path, 2) + ["--shading", "1"]), log=lambda *a: None)
+    clips = sorted((tmp_path / "cache").iterdir())
+    assert len(clips) == 4 and all(p.name.endswith("-n") and (p / "normals.npy").is_file() for p in clips)
+    _, extra = load_model(tmp_path / "run" / "last.safetensors")
+    assert extra["train"]["shading"] == 1.0 and np.isfinite(extra["val_rec_mse"])
+
+
 def test_training_can_start_from_a_checkpoint(tmp_path):
     from feedforward import train as T
     from feedforward.checkpoint import load_model, read_metadata
@@ -410,6 +422,7 @@ def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
     (["--bf16", "maybe"], "--bf16"), (["--resume", "maybe"], "expected true or false"),
     (["--net-heads", "3"], "not divisible by heads"), (["--net-image-encoder", "foo"], "image_encoder"),
     (["--net-window-stride", "300"], "windows start with frame 0"), (["--clip-size", "4"], "--clip-size"),
+    (["--shading", "1.5"], "--shading"), (["--shading", "nan"], "--shading"),
 ])
 def test_bad_training_options_are_one_line_errors(tmp_path, capsys, extra, message):
     """Refused while the options are read: nothing is created or rendered."""

@@ -194,6 +194,26 @@ def test_vertex_colours_land_where_expected():
     assert alpha[0, 0].max() == pytest.approx(1.0) and alpha[0, 0, 0, 0] == 0
 
 
+def test_colours_given_per_call_replace_the_renderers_for_that_call_only():
+    """``render_numpy(colors=...)``: per-frame vertex colours give what a renderer built with them gives, the
+    renderer's own colours come back for the next call, and bad colours are refused."""
+    v, f, colors = sphere(2, 0.3)
+    other = np.ascontiguousarray(colors[:, ::-1])
+    cam = default_camera(32, 32)
+    frames = np.stack([v, v + np.array([0.05, 0, 0], np.float32)])
+    renderer = Renderer(f, colors, RenderConfig(spp=2))
+    own, _ = renderer.render_numpy(frames, cam, seed=3)
+    mixed, _ = renderer.render_numpy(frames, cam, seed=3, colors=np.stack([other, colors]))
+    reference, _ = Renderer(f, other, RenderConfig(spp=2)).render_numpy(frames, cam, seed=3)
+    np.testing.assert_allclose(mixed[0], reference[0], atol=1e-6)
+    np.testing.assert_allclose(mixed[1], own[1], atol=1e-6)
+    assert np.abs(mixed[0] - own[0]).max() > 0.1
+    np.testing.assert_array_equal(renderer.render_numpy(frames, cam, seed=3)[0], own)
+    for bad in (other[:-1], -other, np.full_like(other, np.nan)):
+        with pytest.raises(InputError, match="colors"):
+            renderer.render_numpy(v, cam, colors=bad)
+
+
 def test_gradient_descent_recovers_a_small_translation():
     v, f, c = sphere(2, 0.3)
     cam = default_camera(64, 64)

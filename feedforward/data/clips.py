@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from render.camera import default_camera, orthogonal_views
+from render.errors import InputError
 from render.io.atomic import atomic_dir
 from render.io.mesh import vertex_normals
 
@@ -39,15 +40,20 @@ class ClipConfig:
     """1: the input view only; 4: input plus the three other orthogonal views."""
     spp: int = 4
     """Samples per pixel."""
+    normals: bool = False
+    """Also render the input view's surface normals per pixel (for shading augmentation: :func:`shade_frames`)."""
 
 
 @dataclass
 class Clip:
-    """Shape: frames [T, C, H, W, 3] uint8, masks [T, C, H, W] uint8 (0..255), view 0 = input view."""
+    """Shape: frames [T, C, H, W, 3] uint8, masks [T, C, H, W] uint8 (0..255), view 0 = input view;
+    normals [T, H, W, 3] uint8 or None: the input view's world-space normals n as 255 (n + 1) / 2 times the
+    coverage (decoded by :func:`shade_frames`)."""
 
     asset: ProceduralAsset
     frames: np.ndarray
     masks: np.ndarray
+    normals: np.ndarray | None = None
 
 
 def render_clip(asset: ProceduralAsset, config: ClipConfig = ClipConfig()) -> Clip:
@@ -63,7 +69,42 @@ def render_clip(asset: ProceduralAsset, config: ClipConfig = ClipConfig()) -> Cl
         rgb, alpha = renderer.render_numpy(seq.vertices[t], cameras)
         frames[t] = (np.clip(rgb[0], 0, 1) * 255 + 0.5).astype(np.uint8)
         masks[t] = (np.clip(alpha[0], 0, 1) * 255 + 0.5).astype(np.uint8)
-    return Clip(asset, frames, masks)
+    normals = None
+    if config.normals:  # after the frames, so that their sample pattern is the one without normals
+        encoded = np.stack([(vertex_normals(v, seq.faces) + 1.0) / 2.0 for v in seq.vertices])
+        rgb, _ = renderer.render_numpy(seq.vertices, cameras[:1], colors=encoded)
+        normals = (np.clip(rgb[:, 0], 0, 1) * 255 + 0.5).astype(np.uint8)
+    return Clip(asset, frames, masks, normals)
+
+
+# --- shading augmentation ------------------------------------------------------------------------
+
+def random_shading(rng: np.random.Generator) -> dict:
+    """A random light for :func:`shade_frames`: a direction in the half space towards the input camera (at
+    least 15 degrees above the image plane, so the front is lit), ambient in [0.15, 0.5], and a colour
+    gain per channel in [0.6, 1] scaled so its largest channel is 1 (a tinted light)."""
+    while True:
+        light = rng.normal(size=3)
+        light /= np.linalg.norm(light) + 1e-12
+        if light[2] > np.sin(np.radians(15)):  # the input camera looks along -Z from +Z
+            break
+    gain = rng.uniform(0.6, 1.0, size=3)
+    return {"light": light, "ambient": float(rng.uniform(0.15, 0.5)), "gain": gain / gain.max()}
+
+
+def shade_frames(frames: np.ndarray, normals: np.ndarray, masks: np.ndarray, light: np.ndarray, ambient: float,
+                 gain: np.ndarray) -> np.ndarray:
+    """Unlit frames drawn with Lambertian shading per pixel: colour (ambient + (1 - ambient) max(0, n . l))
+    times the channel ``gain``, with n the pixel's normal decoded from ``normals`` (:class:`Clip`) by its
+    coverage ``masks``. The background stays black (both are premultiplied by the coverage).
+
+    Shape: frames [..., H, W, 3] uint8, normals [..., H, W, 3] uint8, masks [..., H, W] uint8 -> frames uint8."""
+    coverage = np.asarray(masks, np.float32)[..., None] / 255.0
+    n = np.asarray(normals, np.float32) / 255.0 / np.maximum(coverage, 1e-3) * 2.0 - 1.0
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
+    lit = ambient + (1.0 - ambient) * np.clip(n @ np.asarray(light, np.float32), 0.0, 1.0)[..., None]
+    shaded = np.asarray(frames, np.float32) * lit * np.asarray(gain, np.float32)
+    return np.clip(shaded + 0.5, 0, 255).astype(np.uint8)
 
 
 # --- training samples ----------------------------------------------------------------------------
@@ -94,7 +135,11 @@ def window_indices(num_frames: int, length: int, strides: Sequence[int], rng: np
 
 def make_sample(frames: np.ndarray, masks: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                 colors: np.ndarray, points: int, length: int, strides: Sequence[int],
-                rng: np.random.Generator) -> TrainingSample:
+                rng: np.random.Generator, normal_maps: np.ndarray | None = None,
+                shading: float = 0.0) -> TrainingSample:
+    """A training window; with ``shading`` > 0 and the clip's ``normal_maps`` (:class:`Clip` ``normals``), the
+    window's input frames are drawn with a :func:`random_shading` light with that probability (drawn after the
+    window's frames and points, which are then the same with or without the augmentation)."""
     ids = window_indices(len(vertices), length, strides, rng)
     window = np.asarray(vertices[ids], np.float32)
     face_ids, bary = sample_surface(window[0], faces, points, rng)
@@ -102,7 +147,13 @@ def make_sample(frames: np.ndarray, masks: np.ndarray, vertices: np.ndarray, fac
     normals = interpolate(vertex_normals(window[0], faces)[None], faces, face_ids, bary)[0]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-8)
     point_colors = interpolate(np.asarray(colors)[None], faces, face_ids, bary)[0]
-    video = torch.from_numpy(np.ascontiguousarray(frames[ids, 0])).permute(0, 3, 1, 2).float() / 255
+    window_frames = np.ascontiguousarray(frames[ids, 0])
+    if shading > 0:
+        if normal_maps is None:
+            raise InputError("shading augmentation needs clips rendered with normals (ClipConfig(normals=True))")
+        if rng.random() < shading:
+            window_frames = shade_frames(window_frames, normal_maps[ids], masks[ids, 0], **random_shading(rng))
+    video = torch.from_numpy(window_frames).permute(0, 3, 1, 2).float() / 255
     return TrainingSample(video, torch.from_numpy(np.ascontiguousarray(masks[ids, 0])).float() / 255,
                           torch.from_numpy(tracked.astype(np.float32)), torch.from_numpy(normals.astype(np.float32)),
                           torch.from_numpy(point_colors.astype(np.float32)), torch.from_numpy(ids))
@@ -144,7 +195,8 @@ class ClipCache:
 
     def path(self, config: AssetConfig) -> Path:
         c = self.clip_config
-        return self.root / f"{config.family}-{config.motion}-{config.seed}-{config.frames}f-{c.size}px-{c.views}v"
+        return self.root / (f"{config.family}-{config.motion}-{config.seed}-{config.frames}f-{c.size}px-{c.views}v"
+                            + ("-n" if c.normals else ""))
 
     def get(self, config: AssetConfig) -> Path:
         path = self.path(config)
@@ -154,6 +206,8 @@ class ClipCache:
         seq = clip.asset.sequence
         arrays = {"frames": clip.frames, "masks": clip.masks, "vertices": seq.vertices, "faces": seq.faces,
                   "colors": seq.colors, "parts": clip.asset.parts, "stuck": clip.asset.stuck}
+        if clip.normals is not None:
+            arrays["normals"] = clip.normals
         with atomic_dir(path, overwrite=True) as tmp:
             for name, value in arrays.items():
                 np.save(tmp / f"{name}.npy", value)
@@ -167,6 +221,7 @@ class ClipCache:
         """Arrays of a cached clip, memory-mapped (nothing is read until indexed)."""
         path = Path(path)
         out = {name: np.load(path / f"{name}.npy", mmap_mode="r") for name in _ARRAYS}
+        out["normals"] = np.load(path / "normals.npy", mmap_mode="r") if (path / "normals.npy").is_file() else None
         out["meta"] = json.loads((path / "meta.json").read_text())
         return out
 
@@ -175,10 +230,12 @@ class WindowDataset(torch.utils.data.Dataset):
     """Random training windows from cached clips; item ``i`` of epoch ``e`` is reproducible."""
 
     def __init__(self, clip_paths: Sequence[str | Path], points: int = 2048, length: int = 12,
-                 strides: Sequence[int] = (1, 2, 4), samples_per_clip: int = 1, seed: int = 0):
+                 strides: Sequence[int] = (1, 2, 4), samples_per_clip: int = 1, seed: int = 0, shading: float = 0.0):
         self.clip_paths = [Path(p) for p in clip_paths]
         self.points, self.length, self.strides = points, length, tuple(strides)
         self.samples_per_clip, self.seed, self.epoch = samples_per_clip, seed, 0
+        self.shading = shading
+        """Probability of a shaded window (:func:`make_sample`; the clips need normals)."""
 
     def __len__(self) -> int:
         return len(self.clip_paths) * self.samples_per_clip
@@ -190,16 +247,19 @@ class WindowDataset(torch.utils.data.Dataset):
         clip = ClipCache.load(self.clip_paths[index % len(self.clip_paths)])
         rng = np.random.default_rng([self.seed, self.epoch, index])
         return make_sample(clip["frames"], clip["masks"], clip["vertices"], np.asarray(clip["faces"]),
-                           clip["colors"], self.points, self.length, self.strides, rng)
+                           clip["colors"], self.points, self.length, self.strides, rng, clip["normals"], self.shading)
 
 
 class StreamingClips(torch.utils.data.IterableDataset):
     """Endless training windows from freshly generated clips (no disk); workers take disjoint indices."""
 
     def __init__(self, start: int = 0, points: int = 2048, length: int = 12, strides: Sequence[int] = (1, 2, 4),
-                 clip_config: ClipConfig = ClipConfig(views=1), frames: tuple[int, int] = (24, 96)):
+                 clip_config: ClipConfig = ClipConfig(views=1), frames: tuple[int, int] = (24, 96),
+                 shading: float = 0.0):
         self.start, self.points, self.length, self.strides = start, points, length, tuple(strides)
-        self.clip_config, self.frames = clip_config, frames
+        self.clip_config, self.frames, self.shading = clip_config, frames, shading
+        if shading > 0 and not clip_config.normals:
+            self.clip_config = ClipConfig(**{**asdict(clip_config), "normals": True})
 
     def __iter__(self) -> Iterator[TrainingSample]:
         info = torch.utils.data.get_worker_info()
@@ -211,7 +271,7 @@ class StreamingClips(torch.utils.data.IterableDataset):
             seq = clip.asset.sequence
             rng = np.random.default_rng(config.seed)
             yield make_sample(clip.frames, clip.masks, seq.vertices, seq.faces, seq.colors, self.points,
-                              self.length, self.strides, rng)
+                              self.length, self.strides, rng, clip.normals, self.shading)
             index += workers
 
 
