@@ -69,8 +69,8 @@ class TrainConfig:
     """Rendered size of cached training clips."""
     shading: float = 0.0
     """Probability that a training window's input frames are drawn with a random Lambertian light and light
-    colour (feedforward.data.clips.shade_frames; the clips are then cached with their normals, under other
-    names). Validation stays unlit."""
+    colour (feedforward.data.clips.shade_frames; the training clips are then cached with their normals, under
+    other names). Validation stays unlit, on the plain clips."""
     validate_every: int = 250
     """Steps between validations and checkpoints."""
     seed: int = 0
@@ -234,7 +234,8 @@ def train(config: TrainConfig, log=print) -> Path:
     if world > 1:
         dist.barrier()
     paths = [cache.path(training_config(i)) for i in range(config.clips)]
-    val_paths = [cache.get(training_config(i, offset=VALIDATION_SEED_OFFSET))
+    val_cache = ClipCache(config.cache, ClipConfig(size=config.clip_size, views=1))  # unlit: no normals needed
+    val_paths = [val_cache.get(training_config(i, offset=VALIDATION_SEED_OFFSET))
                  for i in range(config.validation_clips)] if rank == 0 else []
 
     static = validate(None, val_paths, config, device) if rank == 0 else None

@@ -91,8 +91,10 @@ class GraphWeights:
 
 def graph_weights(vertices: np.ndarray, faces: np.ndarray, num_nodes: int = 256, k: int = 4,
                   geodesic: bool = True, chunk: int = 32, crease: float = 0.0) -> GraphWeights:
-    """Nodes and vertex weights. A vertex with no node within the geodesic search radius (a thin or
-    separate part) gets a node of its own, so every connected component is driven by its own nodes.
+    """Nodes and vertex weights. Without ``crease``, a vertex with no node within the geodesic search radius
+    (a thin or separate part) gets a node of its own, so every connected component is driven by its own
+    nodes; with it, the radius is unbounded and only a vertex that reaches no node at all (a separate part)
+    gets one.
     ``crease``: geodesic distances lengthened across concave creases (:func:`edge_graph`), so that parts
     fused where they touch take their weights from their own nodes; the nodes stay the same farthest-point
     samples, and the search radius is unbounded (the spacing does not bound creased distances), so even a

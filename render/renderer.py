@@ -192,8 +192,9 @@ class Renderer:
                      colors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Forward-only fast path (data generation). Shape: vertices [T, V, 3] or [V, 3] ->
         (rgb [T, C, H, W, 3], alpha [T, C, H, W]) float32 numpy arrays. A fixed ``seed`` gives the
-        same sample pattern on every call (finite differences need that). ``colors`` [T, V, 3] (or [V, 3]): vertex
-        colours per frame for this call (non-negative; e.g. encoded normals), in place of the renderer's."""
+        same sample pattern on every call (finite differences need that). ``colors`` [T, V, 3] (or [V, 3] for
+        one frame): vertex colours per frame for this call (non-negative; e.g. encoded normals), in place of the
+        renderer's."""
         vertices = np.asarray(vertices, np.float32)
         if vertices.ndim == 2:
             vertices = vertices[None]

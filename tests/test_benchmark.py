@@ -108,6 +108,12 @@ def test_refine_variants_are_valid_configs():
     for name, overrides in variants.items():
         cfg = RefineConfig(**overrides)
         assert all(getattr(cfg, k) == v for k, v in overrides.items()), name
+    # crease 20 is the default since 2026-12-15; the variants measured before it keep the plain graph
+    assert RefineConfig().crease == 20.0 and variants["refined"] == {}
+    creased = {"refined", "refined_crease20", "refined_pixel1_first_crease20", "refined_crease10_both"}
+    for name, overrides in variants.items():
+        if name not in creased:
+            assert overrides.get("crease") == 0.0, name
 
 
 def test_refine_method_improves_the_input_view_on_a_quick_case():

@@ -89,7 +89,7 @@ def test_training_split_excludes_held_out_families():
         assert config.seed >= C.TRAIN_SEED_OFFSET
 
 
-def test_normals_are_rendered_and_decoded_for_shading(tmp_path):
+def test_normals_are_rendered_and_decoded_for_shading():
     """A sphere in front of the camera: its decoded normal points at the camera in the middle and to the
     side at the side; a light along the normal leaves a pixel's colour times the gain, one behind it leaves
     the ambient part, and the background stays black."""
@@ -112,6 +112,11 @@ def test_normals_are_rendered_and_decoded_for_shading(tmp_path):
     cy, cx = int(np.round(ys.mean())), int(np.round(xs.mean()))
     decode = lambda y, x: clip.normals[0, y, x] / 255.0 * 2 - 1
     assert decode(cy, cx)[2] > 0.95  # facing the camera (+Z)
+    # the normals pass samples the pixels as the frame did: at a partly covered pixel, un-premultiplied by the
+    # frame's coverage, the normal keeps unit length
+    edge = (mask >= 96) & (mask < 255)
+    raw = clip.normals[0][edge] / 255.0 / (mask[edge, None] / 255.0) * 2 - 1
+    assert edge.sum() > 20 and np.abs(np.linalg.norm(raw, axis=1) - 1).max() < 0.1
     right = xs.max() - 2  # near the silhouette's right edge, still fully covered
     assert decode(cy, right)[0] > 0.6 and abs(decode(cy, right)[1]) < 0.2
     gain = np.array([1.0, 0.8, 0.6])
@@ -122,7 +127,7 @@ def test_normals_are_rendered_and_decoded_for_shading(tmp_path):
     assert (facing[mask == 0] == 0).all() and facing[cy, right, 0] < facing[cy, cx, 0]  # the side is darker
 
 
-def test_shading_augmentation_changes_only_the_frames(tmp_path, asset):
+def test_shading_augmentation_changes_only_the_frames(tmp_path):
     cache = C.ClipCache(tmp_path, C.ClipConfig(size=32, views=1, normals=True))
     config = AssetConfig(9, "biped", "walk", 10, resolution=36)
     path = cache.get(config)

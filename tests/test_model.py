@@ -338,13 +338,15 @@ def test_a_resumed_run_ends_where_an_uninterrupted_one_does(tmp_path):
 
 
 def test_training_with_shading_augmentation_caches_normals_and_records_it(tmp_path):
-    """``--shading``: the training clips are cached with their normals (under other names); the validation
-    clips too, whose frames are the plain cache's; the probability is in the checkpoint's metadata."""
+    """``--shading``: the training clips are cached with their normals (under other names), the validation
+    clips without; the probability is in the checkpoint's metadata."""
     from feedforward import train as T
 
     T.train(T.config_from_args(_tiny_train_args(tmp_path, 2) + ["--shading", "1"]), log=lambda *a: None)
     clips = sorted((tmp_path / "cache").iterdir())
-    assert len(clips) == 4 and all(p.name.endswith("-n") and (p / "normals.npy").is_file() for p in clips)
+    shaded = [p for p in clips if p.name.endswith("-n")]
+    assert len(shaded) == 3 and all((p / "normals.npy").is_file() for p in shaded)
+    assert len(clips) == 4 and not ((set(clips) - set(shaded)).pop() / "normals.npy").exists()
     _, extra = load_model(tmp_path / "run" / "last.safetensors")
     assert extra["train"]["shading"] == 1.0 and np.isfinite(extra["val_rec_mse"])
 

@@ -65,15 +65,16 @@ def render_clip(asset: ProceduralAsset, config: ClipConfig = ClipConfig()) -> Cl
     renderer = Renderer(seq.faces, seq.colors, RenderConfig(spp=config.spp, seed=asset.config.seed))
     frames = np.empty((seq.num_frames, len(cameras), config.size, config.size, 3), np.uint8)
     masks = np.empty((seq.num_frames, len(cameras), config.size, config.size), np.uint8)
+    normals = np.empty((seq.num_frames, config.size, config.size, 3), np.uint8) if config.normals else None
     for t in range(seq.num_frames):
-        rgb, alpha = renderer.render_numpy(seq.vertices[t], cameras)
+        seed = renderer._next_seed()  # the seed render_numpy would draw itself: the frames do not change
+        rgb, alpha = renderer.render_numpy(seq.vertices[t], cameras, seed=seed)
         frames[t] = (np.clip(rgb[0], 0, 1) * 255 + 0.5).astype(np.uint8)
         masks[t] = (np.clip(alpha[0], 0, 1) * 255 + 0.5).astype(np.uint8)
-    normals = None
-    if config.normals:  # after the frames, so that their sample pattern is the one without normals
-        encoded = np.stack([(vertex_normals(v, seq.faces) + 1.0) / 2.0 for v in seq.vertices])
-        rgb, _ = renderer.render_numpy(seq.vertices, cameras[:1], colors=encoded)
-        normals = (np.clip(rgb[:, 0], 0, 1) * 255 + 0.5).astype(np.uint8)
+        if normals is not None:  # the input view's sample pattern again: the same coverage as its frame and mask
+            encoded = (vertex_normals(seq.vertices[t], seq.faces) + 1.0) / 2.0
+            rgb, _ = renderer.render_numpy(seq.vertices[t], cameras[:1], seed=seed, colors=encoded)
+            normals[t] = (np.clip(rgb[0, 0], 0, 1) * 255 + 0.5).astype(np.uint8)
     return Clip(asset, frames, masks, normals)
 
 

@@ -4,13 +4,14 @@ centroid's error along the input camera's axis (depth) and across it, its motion
 per-vertex error along the view rays and across them (root mean square), and the same split for the
 stuck parts of the sticking cases (per part).
 
-    python tests/benchmarks/error_split.py --cases torus-wave,arms_against [--save DIR]
+    python tests/benchmarks/error_split.py --cases torus-wave,arms_against [--save DIR] [--overrides '{"crease": 0}']
 
 Runs the shipped network and the default refinement on each case (about 2-3 minutes per case on 2
 cores); ``--save`` keeps the frames as DIR/CASE.npz. Figures in docs/refinement.md ("Torus wave and
-raised arms")."""
+raised arms"), measured with the plain graph of that date: ``--overrides '{"crease": 0}'``)."""
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +67,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cases", required=True, help="comma-separated substrings of benchmark case names")
     parser.add_argument("--save", type=Path, help="folder for the frames (CASE.npz)")
+    parser.add_argument("--overrides", default="{}", help="RefineConfig fields of the refinement, as JSON")
     args = parser.parse_args()
+    overrides = json.loads(args.overrides)
     configs = {f"{c.family}-{c.motion}-{c.seed}": c for c, _ in evaluation_configs()}
     for name, build in cases(256, DEFAULT_ASSETS_DIR, only=args.cases.split(",")):
         case = build()
@@ -76,7 +79,7 @@ def main() -> int:
         position = np.asarray(camera.position, np.float64)
         axis = np.asarray(camera.target, np.float64) - position
         axis /= np.linalg.norm(axis)
-        preds = {"static": static_method(case), "raw": raw_method(case), "refined": refine_method()(case)}
+        preds = {"static": static_method(case), "raw": raw_method(case), "refined": refine_method(overrides)(case)}
         print(f"== {name}  (input mask area relative to frame 0: max "
               f"{(case.masks.reshape(len(case.masks), -1).mean(1) / case.masks[0].mean()).max():.2f})")
         print(f"   ground truth centroid towards the camera: {_towards(-(gt.mean(1) - gt[:1].mean(1)) @ axis)}")

@@ -1,6 +1,7 @@
 """Video-only input end to end on benchmark clips: no mesh, the clip composited onto a gradient background.
 
-    .venv/bin/python tests/benchmarks/video_only_bench.py [--cases hexapod-walk-11,quadruped-gallop-21] [--iters 200]
+    .venv/bin/python tests/benchmarks/video_only_bench.py [--cases hexapod-walk-11,quadruped-gallop-21] [--iters 200] \
+        [--refine-args="--crease 0"]
 
 For each case the front-view clip is composited onto a smooth colour gradient, written as an mp4 and run
 through ``refine`` with no ``--mesh`` (masks estimated, mesh inflated from frame 0). Printed per case:
@@ -24,6 +25,8 @@ def main() -> None:
     parser.add_argument("--cases", default="hexapod-walk-11,quadruped-gallop-21")
     parser.add_argument("--iters", type=int, default=200)
     parser.add_argument("--samples", type=int, default=20_000)
+    parser.add_argument("--refine-args", default="", help="more options of the refine command, e.g. '--crease 0' "
+                                                         "(the plain graph, the default before 2026-12-15)")
     args = parser.parse_args()
 
     from feedforward import metrics
@@ -49,7 +52,8 @@ def main() -> None:
             # truth's normalised space and the unseen views are comparable
             save_cameras(Path(tmp) / "camera.json", [default_camera(w, h)])
             rc = refine_main([str(video), "--out", str(out), "--iters", str(args.iters), "--quiet",
-                              "--no-compare-video", "--camera", str(Path(tmp) / "camera.json"), "--masks", "estimate"])
+                              "--no-compare-video", "--camera", str(Path(tmp) / "camera.json"), "--masks", "estimate",
+                              *args.refine_args.split()])
             assert rc == 0
             report = json.loads((out / "report.json").read_text())
             raw, refined = (load_npz(out / f"{n}.npz") for n in ("raw", "refined"))
