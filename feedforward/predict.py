@@ -23,6 +23,10 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_s
 POSE_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_pose.safetensors"
 """The network with the per-frame rigid-motion head: better raw output on the training families, not the
 default (the refinement measured worse from it; docs/network.md)."""
+SHADED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_shaded.safetensors"
+"""The default network's recipe trained with shading augmentation (``mesh4d-train --shading 0.5``): raw output
+as good on unlit input and better on shaded input; not the default, since the refinement was not measured
+from it (docs/network.md)."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:

@@ -48,6 +48,21 @@ def test_pose_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip
     assert raw < 0.8 * static, (raw, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
 
 
+def test_shaded_checkpoint_beats_the_static_baseline_and_the_default_on_a_shaded_held_out_clip(held_out_case):
+    """The checkpoint trained with shading augmentation, on the held-out clip drawn with the benchmark's
+    Lambertian light: below the static baseline and below the default checkpoint (trained on unlit renders)."""
+    from copy import deepcopy
+
+    from feedforward.predict import SHADED_CHECKPOINT, SHIPPED_CHECKPOINT
+    from refine.benchmark import shade_input
+
+    case = deepcopy(held_out_case)
+    shade_input(case)
+    raw, static, _ = _raw_and_static(case, SHADED_CHECKPOINT)
+    default, _, _ = _raw_and_static(case, SHIPPED_CHECKPOINT)
+    assert raw < static and raw < default, (raw, static, default)  # measured: 0.0112, 0.0127, 0.0114
+
+
 def test_trained_windows_join_without_jumps(held_out_case):
     from feedforward.predict import SHIPPED_CHECKPOINT
 
@@ -80,9 +95,10 @@ def test_documented_commands_reproduce_the_shipped_checkpoints():
 
     root = Path(__file__).resolve().parents[1]
     doc = (root / "docs" / "network.md").read_text()
-    blocks = re.findall(r"```sh\n(\.venv/bin/mesh4d-train .*?)\ncp (\S+) (\S+)\n```", doc, re.S)
+    # a block ends at its fence: one without a `cp` line (a run not shipped) is skipped
+    blocks = re.findall(r"```sh\n(\.venv/bin/mesh4d-train (?:(?!```).)*?)\ncp (\S+) (\S+)\n```", doc, re.S)
     shipped = {Path(dst).name for _, _, dst in blocks}
-    assert {"motion_small.safetensors", "motion_pose.safetensors"} <= shipped, shipped
+    assert {"motion_small.safetensors", "motion_pose.safetensors", "motion_shaded.safetensors"} <= shipped, shipped
     for command, src, dst in blocks:
         config = T.config_from_args(shlex.split(command.replace("\\\n", " "))[1:])
         assert src == f"{config.out}/best.safetensors", (src, config.out)
