@@ -108,16 +108,19 @@ def shade_input(case: BenchmarkCase, ambient: float = 0.3, gain=(1.0, 0.85, 0.7)
     ``ambient``) max(0, n . l), light :data:`SHADING_LIGHT`) and a colour ``gain`` (default a warm light),
     which the refinement's unlit renders cannot reproduce, as in camera footage; the masks stay. Records the
     settings in ``case.config["input_shading"]``."""
+    from feedforward.data.clips import lambertian
     from render.io.mesh import vertex_normals
     from render.renderer import RenderConfig, Renderer
 
     gt, size, tint = case.gt, case.video.shape[1], np.asarray(gain, np.float32)
+    renderer = Renderer(gt.faces, gt.colors, RenderConfig(spp=4))
+    seed = renderer.next_seed()  # every frame the sample pattern of a fresh renderer's first call
     frames = []
     for t in range(gt.num_frames):
-        lit = np.clip(vertex_normals(gt.vertices[t], gt.faces) @ SHADING_LIGHT, 0.0, 1.0)
-        colors = np.clip(gt.colors * (ambient + (1.0 - ambient) * lit)[:, None] * tint, 0.0, 1.0)
-        rgb, _ = Renderer(gt.faces, colors.astype(np.float32), RenderConfig(spp=4)).render_numpy(
-            gt.vertices[t], default_camera(size, size))
+        lit = lambertian(vertex_normals(gt.vertices[t], gt.faces), SHADING_LIGHT, ambient)
+        colors = np.clip(gt.colors * lit[:, None] * tint, 0.0, 1.0)
+        rgb, _ = renderer.render_numpy(gt.vertices[t], default_camera(size, size), seed=seed,
+                                       colors=colors.astype(np.float32))
         frames.append(rgb[0, 0])
     case.video = np.stack(frames)
     shading = {"ambient": float(ambient), "gain": [float(g) for g in np.asarray(gain, float)]}

@@ -175,7 +175,9 @@ class Renderer:
         state.params[_COLORS] = self._white if white else self._color_values
         state.params.update()
 
-    def _next_seed(self) -> int:
+    def next_seed(self) -> int:
+        """The seed the next render draws when given none (one per call, from the config's seed): a caller
+        that renders the same pixels twice (other colours, the same samples) passes it to both."""
         self._calls += 1
         return (self.config.seed * 1_000_003 + self._calls * 7919) % (2**31)
 
@@ -211,7 +213,7 @@ class Renderer:
         state = self._ensure(cameras)
         w, h = state.size
         out = np.empty((len(vertices), len(cameras), h, w, 4), np.float32)
-        seed = self._next_seed() if seed is None else int(seed)
+        seed = self.next_seed() if seed is None else int(seed)
         self._set_colors(state, white=False)
         for t, frame in enumerate(vertices):
             # The backward replays frames last to first; leaving the last frame in the scene with
@@ -229,8 +231,6 @@ class Renderer:
         # Zero-area triangles (marching-cubes slivers, collapsed faces during optimisation) give NaN
         # shading frames inside Mitsuba; such samples carry no coverage, so they count as background.
         out = np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
-        if colors is not None:  # the renderer's own colours back for later calls
-            self._set_colors(state, white=False)
         return np.clip(out[..., :3], 0.0, None), np.clip(out[..., 3], 0.0, 1.0)
 
     def render(self, vertices: torch.Tensor, cameras: Camera | Sequence[Camera]) -> RenderOutput:
@@ -251,7 +251,7 @@ class Renderer:
         state = self._ensure(cameras)
         w, h = state.size
         grad = np.zeros_like(vertices, dtype=np.float32)
-        seed = self._next_seed()
+        seed = self.next_seed()
         zeros = np.zeros((h, w, 4), np.float32)
         passes = []
         if grad_rgb is not None:
@@ -320,7 +320,7 @@ def render_wrapped(renderer: Renderer, vertices: torch.Tensor, camera: Camera, s
     renderer._set_camera(state, camera)
     renderer._set_colors(state, white=silhouette)
     integrator = renderer._silhouette_integrator if silhouette else renderer._rgb_integrator
-    seed = renderer._next_seed()
+    seed = renderer.next_seed()
 
     @dr.wrap(source="torch", target="drjit")
     def _render(flat):

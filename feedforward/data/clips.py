@@ -67,7 +67,7 @@ def render_clip(asset: ProceduralAsset, config: ClipConfig = ClipConfig()) -> Cl
     masks = np.empty((seq.num_frames, len(cameras), config.size, config.size), np.uint8)
     normals = np.empty((seq.num_frames, config.size, config.size, 3), np.uint8) if config.normals else None
     for t in range(seq.num_frames):
-        seed = renderer._next_seed()  # the seed render_numpy would draw itself: the frames do not change
+        seed = renderer.next_seed()  # the seed render_numpy would draw itself: the frames do not change
         rgb, alpha = renderer.render_numpy(seq.vertices[t], cameras, seed=seed)
         frames[t] = (np.clip(rgb[0], 0, 1) * 255 + 0.5).astype(np.uint8)
         masks[t] = (np.clip(alpha[0], 0, 1) * 255 + 0.5).astype(np.uint8)
@@ -93,17 +93,23 @@ def random_shading(rng: np.random.Generator) -> dict:
     return {"light": light, "ambient": float(rng.uniform(0.15, 0.5)), "gain": gain / gain.max()}
 
 
+def lambertian(normals: np.ndarray, light: np.ndarray, ambient: float) -> np.ndarray:
+    """The Lambertian shading factor ambient + (1 - ambient) max(0, n . l) of unit ``normals`` [..., 3] under a
+    light towards ``light`` [3]. Shape: [...]."""
+    return ambient + (1.0 - ambient) * np.clip(normals @ light, 0.0, 1.0)
+
+
 def shade_frames(frames: np.ndarray, normals: np.ndarray, masks: np.ndarray, light: np.ndarray, ambient: float,
                  gain: np.ndarray) -> np.ndarray:
-    """Unlit frames drawn with Lambertian shading per pixel: colour (ambient + (1 - ambient) max(0, n . l))
-    times the channel ``gain``, with n the pixel's normal decoded from ``normals`` (:class:`Clip`) by its
+    """Unlit frames drawn with Lambertian shading per pixel: colour times :func:`lambertian` times the channel
+    ``gain``, with n the pixel's normal decoded from ``normals`` (:class:`Clip`) by its
     coverage ``masks``. The background stays black (both are premultiplied by the coverage).
 
     Shape: frames [..., H, W, 3] uint8, normals [..., H, W, 3] uint8, masks [..., H, W] uint8 -> frames uint8."""
     coverage = np.asarray(masks, np.float32)[..., None] / 255.0
     n = np.asarray(normals, np.float32) / 255.0 / np.maximum(coverage, 1e-3) * 2.0 - 1.0
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
-    lit = ambient + (1.0 - ambient) * np.clip(n @ np.asarray(light, np.float32), 0.0, 1.0)[..., None]
+    lit = lambertian(n, np.asarray(light, np.float32), ambient)[..., None]
     shaded = np.asarray(frames, np.float32) * lit * np.asarray(gain, np.float32)
     return np.clip(shaded + 0.5, 0, 255).astype(np.uint8)
 
