@@ -147,3 +147,22 @@ def test_shading_augmentation_changes_only_the_frames(tmp_path):
     stream = C.StreamingClips(points=16, length=3, clip_config=C.ClipConfig(size=24, views=1), frames=(4, 6),
                               shading=1.0)
     assert next(iter(stream)).video.shape == (3, 3, 24, 24)
+
+
+def test_cache_name_tells_apart_every_setting(tmp_path):
+    from dataclasses import replace
+    cache = C.ClipCache(tmp_path, C.ClipConfig(size=32, views=1))
+    config = AssetConfig(9, "biped", "walk", 10, resolution=36)
+    assert cache.path(config) == C.ClipCache(tmp_path, C.ClipConfig(size=32, views=1)).path(AssetConfig(
+        9, "biped", "walk", 10, resolution=36))
+    others = [replace(config, amplitude=0.5), replace(config, yaw_deg=30.0), replace(config, texture="checker"),
+              replace(config, resolution=40), replace(config, fps=12.0)]
+    names = {cache.path(c) for c in others} | {C.ClipCache(tmp_path, C.ClipConfig(size=32, views=1, spp=2)).path(config),
+                                               cache.path(config)}
+    assert len(names) == len(others) + 2
+    small = cache.get(config)
+    large = cache.get(replace(config, amplitude=0.3))  # not served the clip made with amplitude 1
+    assert small != large
+    moved = [np.abs(np.asarray(C.ClipCache.load(p)["vertices"])[-1] - np.asarray(C.ClipCache.load(p)["vertices"])[0]).max()
+             for p in (small, large)]
+    assert moved[1] < moved[0]

@@ -12,6 +12,7 @@ fly instead when no cache is wanted.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -201,9 +202,13 @@ class ClipCache:
         self.root.mkdir(parents=True, exist_ok=True)
 
     def path(self, config: AssetConfig) -> Path:
+        """A readable name plus a digest of every field of both configs (resolution, texture, amplitude,
+        yaw, spp...), so that a clip made with other settings is never taken for this one."""
         c = self.clip_config
+        key = json.dumps({"asset": asdict(config), "clip": asdict(c)}, sort_keys=True)
+        digest = hashlib.sha256(key.encode()).hexdigest()[:12]
         return self.root / (f"{config.family}-{config.motion}-{config.seed}-{config.frames}f-{c.size}px-{c.views}v"
-                            + ("-n" if c.normals else ""))
+                            f"-{digest}" + ("-n" if c.normals else ""))
 
     def get(self, config: AssetConfig) -> Path:
         path = self.path(config)
