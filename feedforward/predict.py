@@ -19,14 +19,19 @@ from .checkpoint import load_model
 from .model import MotionNetwork, check_windows
 from .surface import interpolate, sample_surface
 
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_small.safetensors"
-POSE_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_pose.safetensors"
+_CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+SHADED_CHECKPOINT = _CHECKPOINTS / "motion_shaded.safetensors"
+"""The small network trained with shading augmentation (``mesh4d-train --shading 0.5``), the default since
+2026-12-18: raw and refined output as good as :data:`SMALL_CHECKPOINT`'s on unlit input and better on shaded
+input (docs/network.md)."""
+SHIPPED_CHECKPOINT = SHADED_CHECKPOINT
+"""The default checkpoint of the predictor, the ``refine`` command and the benchmark."""
+SMALL_CHECKPOINT = _CHECKPOINTS / "motion_small.safetensors"
+"""The same recipe trained on unlit renders only: the default until 2026-12-17 (most figures of
+docs/refinement.md start from it)."""
+POSE_CHECKPOINT = _CHECKPOINTS / "motion_pose.safetensors"
 """The network with the per-frame rigid-motion head: better raw output on the training families, not the
 default (the refinement measured worse from it; docs/network.md)."""
-SHADED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "motion_shaded.safetensors"
-"""The default network's recipe trained with shading augmentation (``mesh4d-train --shading 0.5``): raw output
-as good on unlit input and better on shaded input; not the default, since the refinement was not measured
-from it (docs/network.md)."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:

@@ -33,11 +33,13 @@ def _raw_and_static(case, checkpoint):
             predictor.model.config)
 
 
-def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_out_case):
-    from feedforward.predict import SHIPPED_CHECKPOINT
+@pytest.mark.parametrize("name", ["SHIPPED_CHECKPOINT", "SMALL_CHECKPOINT"])
+def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_out_case, name):
+    import feedforward.predict as P
 
-    raw, static, _ = _raw_and_static(held_out_case, SHIPPED_CHECKPOINT)
-    assert raw < static, (raw, static)  # measured: 0.01098 against 0.01270 (docs/network.md)
+    raw, static, _ = _raw_and_static(held_out_case, getattr(P, name))
+    # measured: default (motion_shaded) 0.01089, motion_small 0.01098, static 0.01270 (docs/network.md)
+    assert raw < static, (raw, static)
 
 
 def test_pose_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip(held_out_case):
@@ -48,19 +50,20 @@ def test_pose_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip
     assert raw < 0.8 * static, (raw, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
 
 
-def test_shaded_checkpoint_beats_the_static_baseline_and_the_default_on_a_shaded_held_out_clip(held_out_case):
+def test_shaded_checkpoint_beats_the_static_baseline_and_the_unlit_trained_one_on_a_shaded_held_out_clip(held_out_case):
     """The checkpoint trained with shading augmentation, on the held-out clip drawn with the benchmark's
-    Lambertian light: below the static baseline and below the default checkpoint (trained on unlit renders)."""
+    Lambertian light: below the static baseline and below motion_small (the same recipe trained on unlit renders)."""
     from copy import deepcopy
 
-    from feedforward.predict import SHADED_CHECKPOINT, SHIPPED_CHECKPOINT
+    from feedforward.predict import SHADED_CHECKPOINT, SHIPPED_CHECKPOINT, SMALL_CHECKPOINT
     from refine.benchmark import shade_input
 
     case = deepcopy(held_out_case)
     shade_input(case)
     raw, static, _ = _raw_and_static(case, SHADED_CHECKPOINT)
-    default, _, _ = _raw_and_static(case, SHIPPED_CHECKPOINT)
-    assert raw < static and raw < default, (raw, static, default)  # measured: 0.0112, 0.0127, 0.0114
+    unlit_trained, _, _ = _raw_and_static(case, SMALL_CHECKPOINT)
+    assert SHIPPED_CHECKPOINT == SHADED_CHECKPOINT  # the default since 2026-12-18
+    assert raw < static and raw < unlit_trained, (raw, static, unlit_trained)  # measured: 0.0112, 0.0127, 0.0114
 
 
 def test_trained_windows_join_without_jumps(held_out_case):
