@@ -50,7 +50,7 @@ class CommandConfig:
     decode_size: int = DEFAULT_SIZE
     """Frame size (pixels, square) for the default camera; with --camera, the camera's size is used."""
     checkpoint: str | None = None
-    """Network checkpoint (.safetensors; default: the shipped one)."""
+    """Network checkpoint (.safetensors; default: feedforward/checkpoints/motion_shaded.safetensors)."""
     align: str = "auto"
     """Similarity alignment of the mesh to frame 0: auto (when the frame-0 IoU is below --align-iou), on, off."""
     align_iou: float = 0.6

@@ -223,7 +223,7 @@ class ConvStackBackbone(FeatureBackbone):
 
 
 def network_encoder_backbone(checkpoint: str | Path | None = None) -> ConvStackBackbone:
-    """The convolutional image encoder of a feed-forward checkpoint (default: the shipped one), frozen."""
+    """The convolutional image encoder of a feed-forward checkpoint (default: the default checkpoint, motion_shaded), frozen."""
     from feedforward.checkpoint import load_model
     from feedforward.predict import SHIPPED_CHECKPOINT
 
