@@ -439,8 +439,10 @@ def main(argv: list[str]) -> int:
                                                        "where it exists)")
     parser.add_argument("--quick", action="store_true", help="two tiny cases (for tests)")
     parser.add_argument("--cases", default="", help="comma-separated substrings: run only the matching cases")
-    parser.add_argument("--checkpoint", default=None,
-                        help="network checkpoint that raw and the refined methods start from (default: feedforward/checkpoints/motion_shaded.safetensors)")
+    from feedforward.predict import SHIPPED_CHECKPOINT
+
+    parser.add_argument("--checkpoint", default=None, help="network checkpoint that raw and the refined methods start "
+                        f"from (default: feedforward/checkpoints/{SHIPPED_CHECKPOINT.name})")
     parser.add_argument("--shaded-input", action="store_true",
                         help="draw the input views with Lambertian shading and a warm light (ambient 0.3, gain 1, 0.85, "
                              "0.7) instead of unlit, as camera footage is: for judging colour terms")

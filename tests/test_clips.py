@@ -163,6 +163,6 @@ def test_cache_name_tells_apart_every_setting(tmp_path):
     small = cache.get(config)
     large = cache.get(replace(config, amplitude=0.3))  # not served the clip made with amplitude 1
     assert small != large
-    moved = [np.abs(np.asarray(C.ClipCache.load(p)["vertices"])[-1] - np.asarray(C.ClipCache.load(p)["vertices"])[0]).max()
-             for p in (small, large)]
+    vertices = [np.asarray(C.ClipCache.load(p)["vertices"]) for p in (small, large)]
+    moved = [np.abs(v[-1] - v[0]).max() for v in vertices]
     assert moved[1] < moved[0]
