@@ -82,6 +82,10 @@ class NetworkConfig:
     """With ``global_motion``: the pose token also gets the frame's foreground moments (area, centroid,
     second moments, and their change from frame 0; foreground = not the black background), direct
     evidence of where the object went."""
+    pose_depth: bool = True
+    """With ``global_motion``: the pose head predicts the translation along the input camera's axis (depth)
+    too; false holds it at 0, so only the image-plane translation and the rotation are read out (one view
+    sees depth only through the silhouette's size, which a deformation changes as well)."""
     decode_chunk: int = 4096
     """Vertices decoded per chunk."""
     window: int = 256
@@ -390,7 +394,10 @@ class MotionNetwork(nn.Module):
                 features = torch.cat([features, moments.to(features.dtype)], dim=-1)
             with torch.autocast(video.device.type, enabled=False):  # the pose in fp32 (bf16 would round it)
                 raw = self.pose_head(features.float())  # [B, T, 9]
-            pose = (rotation_6d(raw[..., :6]), raw[..., 6:], points.mean(1).float())
+            trans = raw[..., 6:]
+            if not c.pose_depth:  # the network's input camera looks along -Z (render.camera.default_camera)
+                trans = trans * trans.new_tensor([1.0, 1.0, 0.0])
+            pose = (rotation_6d(raw[..., :6]), trans, points.mean(1).float())
         return tokens[:, :, :k_tokens], fmap0, clip, pose
 
     # --- decoding --------------------------------------------------------------------------------
@@ -435,9 +442,12 @@ class MotionNetwork(nn.Module):
         colours = colours.view(b, t, 3, grid.shape[1], -1).permute(0, 1, 3, 2, 4).flatten(-2)  # [B, T, v, 3S]
         return torch.cat([colours, colours - colours[:, :1]], dim=-1)
 
-    def forward(self, video, points, point_normals, point_colors, vertices, normals, colors, uv=None):
+    def forward(self, video, points, point_normals, point_colors, vertices, normals, colors, uv=None,
+                return_pose: bool = False):
+        """Positions [B, T, V, 3]; with ``return_pose`` also ``encode``'s pose (None without global motion)."""
         motion, fmap0, frames, pose = self.encode(video, points, point_normals, point_colors)
-        return self.decode(motion, fmap0, vertices, normals, colors, uv, frames, pose)
+        positions = self.decode(motion, fmap0, vertices, normals, colors, uv, frames, pose)
+        return (positions, pose) if return_pose else positions
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -32,6 +32,10 @@ docs/refinement.md start from it)."""
 POSE_CHECKPOINT = _CHECKPOINTS / "motion_pose.safetensors"
 """The network with the per-frame rigid-motion head: better raw output on the training families, not the
 default (the refinement measured worse from it; docs/network.md)."""
+RIGID_CHECKPOINT = _CHECKPOINTS / "motion_rigid.safetensors"
+"""The pose network trained with the rigid-motion loss (``mesh4d-train --pose-loss 1``) and shading
+augmentation on twice the clips: the lowest raw error on the benchmark's held-out procedural clips, and
+worse than the static mesh on two of the four real clips; not the default (docs/network.md)."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:

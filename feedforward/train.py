@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from regularizers.arap import rotation_from_covariance
 from render.camera import default_camera
 from render.errors import InputError, check_integer_fields
 from render.io.atomic import atomic_path, check_creatable
@@ -67,6 +68,11 @@ class TrainConfig:
     """Clip cache folder."""
     clip_size: int = 128
     """Rendered size of cached training clips."""
+    pose_loss: float = 0.0
+    """Weight of an auxiliary loss on the pose head (needs --net-global-motion true): the tracked points moved
+    by the predicted rigid motion of each frame, against the same points moved by their best-fit rigid motion
+    (Procrustes on the tracked points), so the pose head is taught the frame's rigid motion directly rather
+    than only through the per-vertex positions. 0 turns it off."""
     shading: float = 0.0
     """Probability that a training window's input frames are drawn with a random Lambertian light and light
     colour (feedforward.data.clips.shade_frames; the training clips are then cached with their normals, under
@@ -97,6 +103,10 @@ class TrainConfig:
             if not (math.isfinite(value) and value >= 0) or (name == "clip_grad" and value == 0):
                 raise InputError(f"--{name.replace('_', '-')} must be finite and "
                                  f"{'> 0' if name == 'clip_grad' else '>= 0'}, got {value}")
+        if not (math.isfinite(self.pose_loss) and self.pose_loss >= 0):
+            raise InputError(f"--pose-loss must be finite and >= 0, got {self.pose_loss}")
+        if self.pose_loss > 0 and not self.network.global_motion:
+            raise InputError("--pose-loss needs --net-global-motion true (it trains the pose head)")
         if not (math.isfinite(self.shading) and 0 <= self.shading <= 1):
             raise InputError(f"--shading must lie in [0, 1], got {self.shading}")
         if not all(0 <= b < 1 for b in self.betas):
@@ -132,6 +142,28 @@ def batch_inputs(batch: TrainingSample, config: NetworkConfig, device) -> tuple[
 def rec_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Squared L2 distance averaged over frames and points (the paper's Rec MSE)."""
     return ((pred - target) ** 2).sum(-1).mean()
+
+
+def rigid_targets(points: torch.Tensor) -> torch.Tensor:
+    """The window's first-frame points moved by each frame's best-fit rigid motion (orthogonal Procrustes
+    about the centroids: R (x - c_0) + c_t). Shape: [B, L, N, 3] -> [B, L, N, 3]; no gradient."""
+    with torch.no_grad():
+        points = points.float()
+        ref = points[:, :1]
+        c_ref, c_t = ref.mean(2, keepdim=True), points.mean(2, keepdim=True)
+        cov = ((ref - c_ref)[..., :, None] * (points - c_t)[..., None, :]).sum(2)  # [B, L, 3, 3]
+        rot = rotation_from_covariance(cov, 1e-12)
+        return (ref - c_ref) @ rot.transpose(-1, -2) + c_t
+
+
+def pose_mse(pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor], ref: torch.Tensor,
+             target: torch.Tensor) -> torch.Tensor:
+    """Squared distance between the points ``ref`` [B, N, 3] moved by the network's pose (rotations [B, T,
+    3, 3], translations [B, T, 3] about centroid [B, 3]) and ``target`` [B, T, N, 3], averaged."""
+    rot, trans, centre = pose
+    local = ref.to(centre.dtype)[:, None] - centre[:, None, None]
+    moved = local @ rot.transpose(-1, -2) + (centre[:, None] + trans)[:, :, None]
+    return ((moved - target) ** 2).sum(-1).mean()
 
 
 def _distributed() -> tuple[int, int]:
@@ -270,15 +302,19 @@ def train(config: TrainConfig, log=print) -> Path:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, config)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
-            pred = ddp(*inputs)
+            pred, pose = ddp(*inputs, return_pose=True)
         loss = rec_mse(pred.float(), target)
+        extra = {}
+        if config.pose_loss > 0:
+            extra["pose_loss"] = pose_mse(pose, inputs[4], rigid_targets(target))
+            loss = loss + config.pose_loss * extra["pose_loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad))
         optimizer.step()
         step += 1
         record = {"step": step, "loss": float(loss.detach()), "lr": lr_at(step - 1, config), "grad_norm": grad_norm,
-                  "seconds": time.perf_counter() - t0}
+                  "seconds": time.perf_counter() - t0} | {k: float(v.detach()) for k, v in extra.items()}
         if rank == 0 and (step % config.validate_every == 0 or step == config.steps):
             record["val_rec_mse"] = validate(model, val_paths, config, device)
             history.append(record)

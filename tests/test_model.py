@@ -84,6 +84,11 @@ def test_global_motion_head_starts_static_and_moves_rigidly_about_the_centroid()
     # the pose reaches the loss: its zero-initialised output layer gets gradients
     out.square().sum().backward()
     assert model.pose_head[-1].weight.grad.abs().sum() > 0
+    # pose_depth false: the same head, without the shift along the input camera's axis (z)
+    flat = MotionNetwork(replace(GLOBAL, pose_depth=False))
+    flat.load_state_dict(model.state_dict())
+    expected = (inputs[4] - centre) @ rz.T + centre + torch.tensor([0.1, -0.2, 0.0])
+    torch.testing.assert_close(flat(*inputs), expected[:, None].expand(-1, 4, -1, -1), atol=1e-5, rtol=0)
 
 
 def test_moment_features_locate_the_foreground():
@@ -351,6 +356,58 @@ def test_training_with_shading_augmentation_caches_normals_and_records_it(tmp_pa
     assert extra["train"]["shading"] == 1.0 and np.isfinite(extra["val_rec_mse"])
 
 
+def test_rigid_targets_recover_a_rigid_motion_and_ignore_a_deformation():
+    from feedforward.model import rotation_6d
+    from feedforward.train import rigid_targets
+
+    g = torch.Generator().manual_seed(3)
+    ref = torch.rand(2, 50, 3, generator=g) - 0.5
+    rot = rotation_6d(torch.randn(2, 4, 6, generator=g))
+    shift = torch.randn(2, 4, 1, 3, generator=g) * 0.1
+    moved = ref[:, None] @ rot.transpose(-1, -2) + shift
+    moved[:, 0] = ref
+    torch.testing.assert_close(rigid_targets(moved), moved, atol=1e-5, rtol=0)
+    # a squash along the axes of a box's corners (no net rotation or translation) has the identity as its fit
+    corners = torch.cartesian_prod(*[torch.tensor([-s, s]) for s in (0.3, 0.2, 0.1)])[None]
+    squash = corners * torch.tensor([1.2, 1 / 1.2, 1.0])
+    target = rigid_targets(torch.stack([corners, squash], dim=1))
+    torch.testing.assert_close(target[:, 1], corners, atol=1e-6, rtol=0)
+
+
+def test_pose_loss_is_zero_at_the_true_pose_and_its_gradient_matches_finite_differences():
+    from feedforward.model import rotation_6d
+    from feedforward.train import pose_mse
+
+    g = torch.Generator().manual_seed(4)
+    ref = torch.rand(1, 20, 3, generator=g, dtype=torch.float64) - 0.5
+    centre = ref.mean(1)
+    raw = torch.randn(1, 3, 6, generator=g, dtype=torch.float64)
+    trans = torch.randn(1, 3, 3, generator=g, dtype=torch.float64) * 0.1
+    rot = rotation_6d(raw)
+    target = (ref[:, None] - centre[:, None, None]) @ rot.transpose(-1, -2) + (centre[:, None] + trans)[:, :, None]
+    assert float(pose_mse((rot, trans, centre), ref, target)) < 1e-20
+    # away from it, against finite differences in the 6D rotation and the translation
+    raw0 = (raw + 0.3 * torch.randn(1, 3, 6, generator=g, dtype=torch.float64)).requires_grad_()
+    trans0 = torch.zeros(1, 3, 3, dtype=torch.float64, requires_grad=True)
+    assert float(pose_mse((rotation_6d(raw0.detach()), trans0.detach(), centre), ref, target)) > 1e-3
+    assert torch.autograd.gradcheck(lambda r, t: pose_mse((rotation_6d(r), t, centre), ref, target), (raw0, trans0))
+
+
+def test_training_with_the_pose_loss_records_it_and_teaches_the_pose_head(tmp_path):
+    """``--pose-loss``: logged per step, in the checkpoint's metadata; over a short run it falls."""
+    import json
+
+    from feedforward import train as T
+
+    T.train(T.config_from_args(_tiny_train_args(tmp_path, 40) + ["--lr", "2e-3", "--pose-loss", "1"]),
+            log=lambda *a: None)
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["pose_loss"] for r in log[:5]]), np.mean([r["pose_loss"] for r in log[-5:]])
+    assert last < 0.8 * first, (first, last)
+    _, extra = load_model(tmp_path / "run" / "last.safetensors")
+    assert extra["train"]["pose_loss"] == 1.0
+
+
 def test_training_can_start_from_a_checkpoint(tmp_path):
     from feedforward import train as T
     from feedforward.checkpoint import load_model, read_metadata
@@ -425,6 +482,8 @@ def test_distributed_data_parallel_on_cpu_with_gloo(tmp_path):
     (["--net-heads", "3"], "not divisible by heads"), (["--net-image-encoder", "foo"], "image_encoder"),
     (["--net-window-stride", "300"], "windows start with frame 0"), (["--clip-size", "4"], "--clip-size"),
     (["--shading", "1.5"], "--shading"), (["--shading", "nan"], "--shading"),
+    (["--pose-loss", "-1"], "--pose-loss"),
+    (["--pose-loss", "1", "--net-global-motion", "false", "--net-silhouette-moments", "false"], "needs --net-global-motion"),
 ])
 def test_bad_training_options_are_one_line_errors(tmp_path, capsys, extra, message):
     """Refused while the options are read: nothing is created or rendered."""

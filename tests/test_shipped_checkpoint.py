@@ -50,6 +50,14 @@ def test_pose_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip
     assert raw < 0.8 * static, (raw, static)  # measured: 0.0081 against 0.0127 (docs/network.md)
 
 
+def test_rigid_loss_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip(held_out_case):
+    from feedforward.predict import RIGID_CHECKPOINT
+
+    raw, static, config = _raw_and_static(held_out_case, RIGID_CHECKPOINT)
+    assert config.global_motion and config.silhouette_moments
+    assert raw < 0.8 * static, (raw, static)  # measured: 0.0092 against 0.0127 (docs/network.md)
+
+
 def test_shaded_checkpoint_beats_the_static_baseline_and_the_unlit_trained_one_on_a_shaded_held_out_clip(held_out_case):
     """The checkpoint trained with shading augmentation, on the held-out clip drawn with the benchmark's
     Lambertian light: below the static baseline and below motion_small (the same recipe trained on unlit renders)."""
@@ -101,7 +109,8 @@ def test_documented_commands_reproduce_the_shipped_checkpoints():
     # a block ends at its fence: one without a `cp` line (a run not shipped) is skipped
     blocks = re.findall(r"```sh\n(\.venv/bin/mesh4d-train (?:(?!```).)*?)\ncp (\S+) (\S+)\n```", doc, re.S)
     shipped = {Path(dst).name for _, _, dst in blocks}
-    assert {"motion_small.safetensors", "motion_pose.safetensors", "motion_shaded.safetensors"} <= shipped, shipped
+    assert {"motion_small.safetensors", "motion_pose.safetensors", "motion_shaded.safetensors",
+            "motion_rigid.safetensors"} <= shipped, shipped
     for command, src, dst in blocks:
         config = T.config_from_args(shlex.split(command.replace("\\\n", " "))[1:])
         assert src == f"{config.out}/best.safetensors", (src, config.out)
