@@ -33,9 +33,10 @@ POSE_CHECKPOINT = _CHECKPOINTS / "motion_pose.safetensors"
 """The network with the per-frame rigid-motion head: better raw output on the training families, not the
 default (the refinement measured worse from it; docs/network.md)."""
 RIGID_CHECKPOINT = _CHECKPOINTS / "motion_rigid.safetensors"
-"""The pose network trained with the rigid-motion loss (``mesh4d-train --pose-loss 1``) and shading
-augmentation on twice the clips: the lowest raw error on the benchmark's held-out procedural clips, and
-worse than the static mesh on two of the four real clips; not the default (docs/network.md)."""
+"""The pose network trained with the rigid-motion loss (``mesh4d-train --pose-loss 1``), without the pose
+head's depth (``--net-pose-depth false``) and with shading augmentation on twice the clips: the lowest raw
+error on the benchmark's held-out procedural clips, and no better than the default on the real clips; not
+the default (docs/network.md)."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:

@@ -54,8 +54,8 @@ def test_rigid_loss_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_ou
     from feedforward.predict import RIGID_CHECKPOINT
 
     raw, static, config = _raw_and_static(held_out_case, RIGID_CHECKPOINT)
-    assert config.global_motion and config.silhouette_moments
-    assert raw < 0.8 * static, (raw, static)  # measured: 0.0092 against 0.0127 (docs/network.md)
+    assert config.global_motion and config.silhouette_moments and not config.pose_depth
+    assert raw < 0.8 * static, (raw, static)  # measured: 0.0078 against 0.0127 (docs/network.md)
 
 
 def test_shaded_checkpoint_beats_the_static_baseline_and_the_unlit_trained_one_on_a_shaded_held_out_clip(held_out_case):
