@@ -305,7 +305,8 @@ def train(config: TrainConfig, log=print) -> Path:
             pred, pose = ddp(*inputs, return_pose=True)
         loss = rec_mse(pred.float(), target)
         extra = {}
-        if config.pose_loss > 0:
+        if config.pose_loss > 0:  # "loss" is then the sum; both terms are logged beside it
+            extra["rec_mse"] = loss
             extra["pose_loss"] = pose_mse(pose, inputs[4], rigid_targets(target))
             loss = loss + config.pose_loss * extra["pose_loss"]
         optimizer.zero_grad(set_to_none=True)

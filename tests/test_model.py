@@ -404,6 +404,8 @@ def test_training_with_the_pose_loss_records_it_and_teaches_the_pose_head(tmp_pa
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     first, last = np.mean([r["pose_loss"] for r in log[:5]]), np.mean([r["pose_loss"] for r in log[-5:]])
     assert last < 0.8 * first, (first, last)
+    for r in log:
+        assert abs(r["loss"] - (r["rec_mse"] + r["pose_loss"])) < 1e-6 * max(1.0, r["loss"])
     _, extra = load_model(tmp_path / "run" / "last.safetensors")
     assert extra["train"]["pose_loss"] == 1.0
 
