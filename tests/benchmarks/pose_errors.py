@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from feedforward import metrics
+from feedforward.model import MotionNetwork
 from feedforward.predict import SHIPPED_CHECKPOINT, MotionPredictor
 from refine import benchmark as B
 from regularizers.arap import rotation_from_covariance
@@ -63,18 +64,10 @@ def main() -> None:
     p.add_argument("--no-depth", action="store_true")
     args = p.parse_args()
     predictor = MotionPredictor.from_checkpoint(args.checkpoint)
-    if args.no_depth:
-        encode = predictor.model.encode
-
-        def no_depth(*a, **k):
-            motion, fmap0, frames, pose = encode(*a, **k)
-            if pose is not None:
-                trans = pose[1].clone()
-                trans[..., 2] = 0  # the input camera looks along -Z
-                pose = (pose[0], trans, pose[2])
-            return motion, fmap0, frames, pose
-
-        predictor.model.encode = no_depth
+    if args.no_depth:  # the same weights with the pose head's depth held at 0 (NetworkConfig.pose_depth)
+        model = MotionNetwork(replace(predictor.model.config, pose_depth=False))
+        model.load_state_dict(predictor.model.state_dict())
+        predictor = MotionPredictor(model)
     held = {k: [] for k in ("raw", "static", "translation", "rigid")}
     print(f"{'case':28s} {'raw':>8s} {'static':>8s} {'transl.':>8s} {'rigid':>8s} | rotation: true, error (deg) |"
           f" translation: true, error, depth error, across")
