@@ -17,6 +17,7 @@ from render.io.mesh import Mesh, Normalization
 
 from .checkpoint import load_model
 from .model import MotionNetwork, check_windows
+from .pose import PoseCorrection, correct_poses
 from .surface import interpolate, sample_surface
 
 _CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
@@ -83,8 +84,12 @@ class MotionPredictor:
     window, so a shared frame is predicted at two temporal positions; the cross-fade blends the two."""
 
     def __init__(self, model: MotionNetwork, device: str = "cpu", seed: int = 0, window: int | None = None,
-                 window_stride: int | None = None):
+                 window_stride: int | None = None, pose_correction: PoseCorrection | None = None):
         self.model = model.to(device).eval()
+        self.pose_correction = pose_correction
+        """None, or the settings of the correction of each frame's rigid motion after the network
+        (:mod:`feedforward.pose`); its last report is ``pose_report``."""
+        self.pose_report: dict | None = None
         self.device = device
         self.seed = seed
         self.window = model.config.window if window is None else window
@@ -95,16 +100,19 @@ class MotionPredictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path = SHIPPED_CHECKPOINT, device: str = "cpu", window: int | None = None,
-                        window_stride: int | None = None) -> "MotionPredictor":
+                        window_stride: int | None = None,
+                        pose_correction: PoseCorrection | None = None) -> "MotionPredictor":
         model, _ = load_model(path, device)
-        return cls(model, device, window=window, window_stride=window_stride)
+        return cls(model, device, window=window, window_stride=window_stride, pose_correction=pose_correction)
 
     @torch.no_grad()
     def predict_normalized(self, frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
-                           camera: Camera | None = None, track=None) -> np.ndarray:
+                           camera: Camera | None = None, track=None, pose_frames: np.ndarray | None = None) -> np.ndarray:
         """Shape: frames [T, H, W, 3] in [0, 1]; vertices [V, 3] in the normalised cube -> [T, V, 3].
 
         ``track(iterable, total, description)`` (optional) wraps the loop over windows for a progress bar.
+        With :attr:`pose_correction`, each frame's rigid motion is then corrected against ``pose_frames``
+        (the same video at any resolution of the same aspect, e.g. the input's own; default ``frames``).
 
         A mesh whose file splits vertices at seams is welded first (:func:`render.io.mesh.weld`): the network
         sees the surface's smooth normals, as in training, and duplicates get one position."""
@@ -113,7 +121,7 @@ class MotionPredictor:
         welded = weld(vertices, faces)
         if not welded.identity:
             pred = self.predict_normalized(frames, np.asarray(vertices)[welded.first], welded.faces,
-                                           welded.reduce(np.asarray(colors, np.float32)), camera, track)
+                                           welded.reduce(np.asarray(colors, np.float32)), camera, track, pose_frames)
             return welded.expand(pred)
         c = self.model.config
         camera = camera or default_camera(c.image_size, c.image_size)
@@ -140,6 +148,10 @@ class MotionPredictor:
             total[ids] += w
         out /= total[:, None, None]
         out[0] = vertices  # frame 0 is the reference mesh (the output contract)
+        self.pose_report = None
+        if self.pose_correction is not None:
+            out, self.pose_report = correct_poses(frames if pose_frames is None else pose_frames, vertices, faces,
+                                                  out, camera, self.pose_correction)
         return out
 
     def predict(self, frames: np.ndarray, mesh: Mesh, camera: Camera | None = None) -> np.ndarray:

@@ -355,10 +355,12 @@ def cases(size: int, assets_dir: Path | None, quick: bool = False,
 def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.CHAMFER_SAMPLES,
         assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
         quiet: bool = False, only: list[str] | None = None, checkpoint: str | Path | None = None,
-        shaded: bool = False) -> list[dict]:
+        shaded: bool = False, pose_correction: bool = False) -> list[dict]:
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
     refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
-    each of their rows and in the summary; ``shaded``: the input views drawn by :func:`shade_input`."""
+    each of their rows and in the summary; ``shaded``: the input views drawn by :func:`shade_input`;
+    ``pose_correction``: the network's frames corrected by :mod:`feedforward.pose` (default settings),
+    recorded in the summary."""
     from feedforward.checkpoint import checkpoint_files
     from feedforward.predict import SHIPPED_CHECKPOINT
 
@@ -376,10 +378,13 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
 
     previous = _PREDICTORS.pop("raw", None)
     try:
-        if checkpoint is not None:  # a missing or unreadable file is an InputError here, before any case runs
-            _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(checkpoint)
+        if checkpoint is not None or pose_correction:  # a bad file is an InputError here, before any case runs
+            from feedforward.pose import PoseCorrection
+
+            _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(checkpoint or SHIPPED_CHECKPOINT,
+                                                                 pose_correction=PoseCorrection() if pose_correction else None)
         return _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint, shaded,
-                    inputs)
+                    inputs, pose_correction)
     finally:
         _PREDICTORS.pop("raw", None)
         if previous is not None:
@@ -393,7 +398,7 @@ def _checkpoint_record(path: str | Path) -> dict:
 
 
 def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint, shaded,
-         inputs) -> list[dict]:
+         inputs, pose_correction=False) -> list[dict]:
     record = _checkpoint_record(checkpoint) if checkpoint is not None else None
     console = make_console(quiet)
     rows = []
@@ -423,6 +428,10 @@ def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only,
         (tmp / "table.md").write_text(table + "\n")
         summary = {"rows": rows, "size": size, "samples": samples, "input": "shaded" if shaded else "unlit"}
         summary |= {"checkpoint": record} if record else {}
+        if pose_correction:
+            from feedforward.pose import PoseCorrection
+
+            summary["pose_correction"] = PoseCorrection().to_dict()
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
         plot(rows, tmp / "plot.png")
     print(table)
@@ -446,6 +455,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--shaded-input", action="store_true",
                         help="draw the input views with Lambertian shading and a warm light (ambient 0.3, gain 1, 0.85, "
                              "0.7) instead of unlit, as camera footage is: for judging colour terms")
+    parser.add_argument("--pose-correction", action="store_true",
+                        help="correct each frame's rigid motion after the network by matching frame-0 patches "
+                             "(feedforward/pose.py; default settings)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -456,7 +468,8 @@ def main(argv: list[str]) -> int:
         make_console(args.quiet).print(f"note: no real assets at {DEFAULT_ASSETS_DIR}: only the procedural cases run")
     run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
         assets, args.quick, args.overwrite, args.quiet,
-        [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint, args.shaded_input)
+        [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint, args.shaded_input,
+        args.pose_correction)
     return 0
 
 

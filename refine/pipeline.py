@@ -51,6 +51,8 @@ class CommandConfig:
     """Frame size (pixels, square) for the default camera; with --camera, the camera's size is used."""
     checkpoint: str | None = None
     """Network checkpoint (.safetensors; default: feedforward/checkpoints/motion_shaded.safetensors)."""
+    pose_correction: bool = False
+    """After the network, correct each frame's rigid motion by matching frame-0 patches of the input video (feedforward/pose.py; docs/network.md, "Pose correction")."""
     align: str = "auto"
     """Similarity alignment of the mesh to frame 0: auto (when the frame-0 IoU is below --align-iou), on, off."""
     align_iou: float = 0.6
@@ -393,13 +395,17 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         # feed-forward prediction (the input view: the first video)
         from feedforward.predict import MotionPredictor
 
-        predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT)
+        from feedforward.pose import PoseCorrection
+
+        predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT,
+                                                    pose_correction=PoseCorrection() if config.pose_correction else None)
         predictor.seed = rcfg.seed
         image = predictor.model.config.image_size
         _, frames0, _ = inputs.views[0]
         net_cam = views[0].camera.resized(image, image)
         net_frames = _resized_float(frames0, image, image)
-        raw = predictor.predict_normalized(net_frames, aligned, mesh.faces, mesh.colors, net_cam, track=track)
+        raw = predictor.predict_normalized(net_frames, aligned, mesh.faces, mesh.colors, net_cam, track=track,
+                                           pose_frames=views[0].frames)
         lap("predict")
 
         # refinement
@@ -449,7 +455,8 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
             "points": int(len(refiner.weld.first)), "fps": inputs.fps,
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
-            "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "metrics": metrics,
+            "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "pose_correction": predictor.pose_report,
+            "metrics": metrics,
             "refinement": refinement, "timings": timings, "memory_estimate_gb": need,
             "environment": {"python": platform.python_version(), "variant": renderer.mi.variant(),
                             "cpus": os.cpu_count()},

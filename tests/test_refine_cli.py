@@ -48,7 +48,8 @@ def _run(argv):
 def test_refine_end_to_end_with_every_export(tiny, tmp_path):
     out = tmp_path / "out"
     rc = _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
-               "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--export-obj", "--export-pc2"])
+               "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--export-obj", "--export-pc2",
+               "--pose-correction"])
     assert rc == 0
     for name in ("raw.npz", "refined.npz", "raw.glb", "refined.glb", "compare.mp4", "report.json", "report.md",
                  "loss.png", "raw.pc2", "refined.pc2", "obj/frame_0000.obj"):
@@ -58,6 +59,7 @@ def test_refine_end_to_end_with_every_export(tiny, tmp_path):
     assert report["frames"] == 4 and report["refine"]["iters"] == 2
     assert report["refine"]["regularized_frames_used"] == 0  # auto: a short clip
     assert len(report["refinement"]["history"]) == 2
+    assert report["command"]["pose_correction"] and report["pose_correction"]["frames"] == 3  # the correction ran
     assert set(report["metrics"]) == {"raw", "refined"}
     for name in ("raw", "refined"):
         seq = load_npz(out / f"{name}.npz")

@@ -120,3 +120,24 @@ def test_documented_commands_reproduce_the_shipped_checkpoints():
         differ = {k: (settings[k], v) for k, v in stored.items()
                   if k not in ("out", "resume") and k in settings and settings[k] != (tuple(v) if isinstance(v, list) else v)}
         assert not differ, (dst, differ)
+
+
+def test_pose_correction_lowers_the_rigid_checkpoints_error_on_a_turning_held_out_clip():
+    """The winged gallop (a held-out motion; seed 41 is not a benchmark case) turns as it runs, which the
+    network hardly reads (docs/network.md, "Pose correction"); the correction takes up part of it."""
+    from feedforward import metrics
+    from feedforward.data.procedural import AssetConfig
+    from feedforward.pose import PoseCorrection
+    from feedforward.predict import RIGID_CHECKPOINT
+    from refine.benchmark import procedural_case, static_method
+
+    case = procedural_case(AssetConfig(41, "winged", "gallop", 24, resolution=40, yaw_deg=30), ["held_out_motion"], 96)
+    gt = case.gt.vertices
+    error = lambda pred: metrics.trajectory_errors(pred, gt)["rec_mse"]
+    plain = MotionPredictor.from_checkpoint(RIGID_CHECKPOINT)
+    corrected = MotionPredictor(plain.model, pose_correction=PoseCorrection())
+    args = (case.video, gt[0], case.gt.faces, case.gt.colors)
+    raw, fixed = error(plain.predict_normalized(*args)), error(corrected.predict_normalized(*args))
+    # measured: 0.00346 corrected, 0.00450 without, static 0.00626
+    assert fixed < 0.85 * raw and fixed < 0.6 * error(static_method(case)), (fixed, raw)
+    assert corrected.pose_report["frames_corrected"] > 10

@@ -7,7 +7,9 @@ across it.
 
 ``--set dev`` uses other clips of the held-out families instead: the benchmark's procedural held-out configs
 with the seed plus 100 and the yaw plus 45 degrees (not benchmark cases; for looking at a run without
-choosing on the benchmark). ``--no-depth`` zeroes the depth of the pose head's translation at inference.
+choosing on the benchmark). ``--no-depth`` zeroes the depth of the pose head's translation at inference;
+``--pose-correction`` corrects the network's frames by feedforward/pose.py (default settings), on the
+full-size input view.
 
     .venv/bin/python tests/benchmarks/pose_errors.py --checkpoint feedforward/checkpoints/motion_rigid.safetensors
 """
@@ -21,6 +23,7 @@ import torch
 
 from feedforward import metrics
 from feedforward.model import MotionNetwork
+from feedforward.pose import PoseCorrection
 from feedforward.predict import SHIPPED_CHECKPOINT, MotionPredictor
 from refine import benchmark as B
 from regularizers.arap import rotation_from_covariance
@@ -62,12 +65,14 @@ def main() -> None:
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--assets", default=str(B.DEFAULT_ASSETS_DIR))
     p.add_argument("--no-depth", action="store_true")
+    p.add_argument("--pose-correction", action="store_true")
     args = p.parse_args()
-    predictor = MotionPredictor.from_checkpoint(args.checkpoint)
+    correction = PoseCorrection() if args.pose_correction else None
+    predictor = MotionPredictor.from_checkpoint(args.checkpoint, pose_correction=correction)
     if args.no_depth:  # the same weights with the pose head's depth held at 0 (NetworkConfig.pose_depth)
         model = MotionNetwork(replace(predictor.model.config, pose_depth=False))
         model.load_state_dict(predictor.model.state_dict())
-        predictor = MotionPredictor(model)
+        predictor = MotionPredictor(model, pose_correction=correction)
     held = {k: [] for k in ("raw", "static", "translation", "rigid")}
     print(f"{'case':28s} {'raw':>8s} {'static':>8s} {'transl.':>8s} {'rigid':>8s} | rotation: true, error (deg) |"
           f" translation: true, error, depth error, across")

@@ -1,0 +1,260 @@
+"""Pose correction: the network's per-frame rigid motion corrected by matching frame-0 patches in each frame.
+
+The small network reads the image-plane translation of the object well but hardly its rotation
+(docs/network.md, "Where the error is"). This step, run after the network and before any refinement, takes
+surface points that frame 0 shows with texture, looks in frame t for each point's frame-0 patch near where
+the network put the point (normalised cross-correlation over a search window), and fits one small rigid
+correction of the whole frame (a rotation about the frame's centroid and a translation across the camera's
+axis, never along it) to those matches by robust Gauss-Newton on the reprojection error. A correction is
+kept only where it explains the matches clearly better than none; otherwise the network's frame stands.
+The non-rigid part of the network's prediction moves with the correction, unchanged.
+
+It is an estimator of five numbers per frame, not an optimisation of the mesh: 8-25 ms a frame on this CPU
+on the benchmark's clips (docs/network.md, "Pose correction"). Its settings were chosen on clips of the
+held-out families that are not benchmark cases (``tests/benchmarks/pose_errors.py --set dev``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from render.camera import Camera
+from render.errors import InputError, check_integer_fields
+
+from regularizers.arap import rotation_from_covariance
+
+
+@dataclass(frozen=True)
+class PoseCorrection:
+    """Settings of :func:`correct_poses`."""
+
+    size: int = 128
+    """Longer image side the matching runs at (frames are area-downsampled to it, never upsampled)."""
+    patch: int = 7
+    """Side of the matched square patches, in pixels at ``size`` (odd)."""
+    radius: int = 12
+    """Search radius around the network's projection of each point, in pixels at ``size``."""
+    points: int = 400
+    """Surface points (vertices seen and textured in frame 0) matched in every frame."""
+    min_ncc: float = 0.7
+    """Normalised cross-correlation a match needs to count."""
+    min_texture: float = 0.15
+    """Norm of a point's zero-mean frame-0 patch (colours in [0, 1]) below which it is too plain to match."""
+    min_matches: int = 20
+    """Matches a frame needs before it is corrected at all."""
+    min_gain: float = 0.2
+    """A correction is kept only where it lowers the robust reprojection cost of the matches by this fraction."""
+    rounds: int = 3
+    """Match-and-fit rounds per frame (each from the frame as the previous round left it)."""
+    iterations: int = 6
+    """Gauss-Newton iterations per fit."""
+    huber_px: float = 1.0
+    """Huber threshold of the reprojection error, in pixels at ``size``."""
+    seed: int = 0
+    """Seed of the choice of points."""
+
+    def __post_init__(self):
+        check_integer_fields(self, {"size": (16, 4096), "patch": (3, 63), "radius": (1, 64), "points": (3, 100_000),
+                                    "min_matches": (3, 100_000), "rounds": (1, 100), "iterations": (1, 100),
+                                    "seed": (0, 2**63 - 1)}, lambda name: f"pose correction {name}")
+        if self.patch % 2 == 0:
+            raise InputError(f"pose correction patch must be odd, got {self.patch}")
+        for name, lo, hi in (("min_ncc", -1.0, 1.0), ("min_texture", 0.0, math.inf), ("min_gain", 0.0, 1.0),
+                             ("huber_px", 1e-6, math.inf)):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
+                raise InputError(f"pose correction {name} must be a number in [{lo}, {hi}], got {value!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _features(image: torch.Tensor, patch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every pixel's patch (zero-padded), zero-mean over all its values and unit-norm, and its norm before
+    normalising. [3, H, W] -> ([3 patch^2, H W], [H W])."""
+    p = F.unfold(image[None], patch, padding=patch // 2)[0]
+    p = p - p.mean(0, keepdim=True)
+    norm = p.norm(dim=0)
+    return p / norm.clamp_min(1e-6), norm
+
+
+def _correlations(templates: torch.Tensor, image: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
+    """Normalised cross-correlation of every template [N, 3, p, p] (zero-mean, unit-norm) with the patch
+    (zero-padded) centred on every pixel inside ``box`` (column and row ranges [x0, x1) x [y0, y1)) of
+    ``image`` [3, H, W] -> [N, y1 - y0, x1 - x0]."""
+    x0, x1, y0, y1 = box
+    patch = templates.shape[-1]
+    half = patch // 2
+    region = F.pad(image, (half, half, half, half))[None, :, y0:y1 + 2 * half, x0:x1 + 2 * half]
+    dots = F.conv2d(region, templates)[0]
+    ones = torch.ones(1, 3, patch, patch, dtype=image.dtype)
+    total, squares = F.conv2d(region, ones)[0, 0], F.conv2d(region * region, ones)[0, 0]
+    spread = (squares - total * total / (3 * patch * patch)).clamp_min(0).sqrt()
+    return dots / spread.clamp_min(1e-6)
+
+
+def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: np.ndarray,
+                    radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """For each template, the pixel within ``radius`` of its centre (column, row; clipped to ``box``) where
+    :func:`_correlations`'s ``ncc`` peaks, and the peak. -> (pixels [N, 2], ncc [N])."""
+    x0, x1, y0, y1 = box
+    side = 2 * radius + 1
+    offsets = torch.arange(-radius, radius + 1)
+    cx = (torch.from_numpy(centres[:, 0])[:, None] + offsets).clamp(x0, x1 - 1) - x0  # [N, side]
+    cy = (torch.from_numpy(centres[:, 1])[:, None] + offsets).clamp(y0, y1 - 1) - y0
+    n, bw = len(centres), x1 - x0
+    window = ncc.view(n, -1).gather(1, (cy[:, :, None] * bw + cx[:, None, :]).view(n, side * side))
+    score, k = window.max(1)
+    pixels = torch.stack([cx.gather(1, (k % side)[:, None])[:, 0] + x0, cy.gather(1, (k // side)[:, None])[:, 0] + y0], -1)
+    return pixels.numpy(), score.numpy()
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    z = np.zeros(len(a))
+    return np.stack([np.stack([z, -a[:, 2], a[:, 1]], -1), np.stack([a[:, 2], z, -a[:, 0]], -1),
+                     np.stack([-a[:, 1], a[:, 0], z], -1)], 1)
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    theta = float(np.linalg.norm(w))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = _skew((w / theta)[None])[0]
+    return np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
+
+
+def _huber(r: np.ndarray, delta: float) -> float:
+    return float(np.where(r < delta, 0.5 * r * r, delta * (r - 0.5 * delta)).sum())
+
+
+def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, camera: Camera, iterations: int = 6,
+                   huber_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The rigid correction (rotation R about ``centre``, translation t across the camera's axis) that moves
+    ``points`` [N, 3] so that they project onto ``targets`` [N, 2] (pixels of ``camera``), by iteratively
+    reweighted Gauss-Newton on the Huber reprojection error. Returns (R, t, cost before, cost after)."""
+    right, up, forward = camera.basis()
+    basis = np.stack([right, up, forward])  # world -> camera axes
+    across = np.stack([right, up], 1)  # [3, 2]: the translation's two directions
+    f = camera.focal_px
+    pos = np.asarray(camera.position)
+    rel0 = points - centre
+
+    def project(rot, shift):
+        a = rel0 @ rot.T
+        cam = (a + centre + shift - pos) @ basis.T
+        uv = np.stack([0.5 * camera.width + f * cam[:, 0] / cam[:, 2], 0.5 * camera.height - f * cam[:, 1] / cam[:, 2]], -1)
+        return a, cam, uv
+
+    rot, shift = np.eye(3), np.zeros(3)
+    _, _, uv = project(rot, shift)
+    before = _huber(np.linalg.norm(uv - targets, axis=1), huber_px)
+    for _ in range(iterations):
+        a, cam, uv = project(rot, shift)
+        r = (uv - targets)  # [N, 2]
+        x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
+        d_uv = np.zeros((len(points), 2, 3))  # d(u, v) / d(camera coordinates)
+        d_uv[:, 0, 0], d_uv[:, 0, 2] = f / z, -f * x / z ** 2
+        d_uv[:, 1, 1], d_uv[:, 1, 2] = -f / z, f * y / z ** 2
+        d_world = d_uv @ basis  # [N, 2, 3]
+        jac = np.concatenate([d_world @ -_skew(a), d_world @ across], -1).reshape(-1, 5)  # rotation (left), shift
+        norm = np.linalg.norm(r, axis=1)
+        w = np.repeat(np.where(norm < huber_px, 1.0, huber_px / np.maximum(norm, 1e-12)), 2)
+        lhs = jac.T @ (w[:, None] * jac) + 1e-9 * np.eye(5)
+        step = -np.linalg.solve(lhs, jac.T @ (w * r.reshape(-1)))
+        rot = _rodrigues(step[:3]) @ rot
+        shift = shift + across @ step[3:]
+    _, _, uv = project(rot, shift)
+    return rot, shift, before, _huber(np.linalg.norm(uv - targets, axis=1), huber_px)
+
+
+def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, positions: np.ndarray, camera: Camera,
+                  config: PoseCorrection = PoseCorrection()) -> tuple[np.ndarray, dict]:
+    """``positions`` [T, V, 3] (frame 0 = ``vertices``, the reference) with each later frame's rigid motion
+    corrected against ``frames`` [T, H, W, 3] in [0, 1], seen by ``camera`` (any resolution of the frames'
+    aspect). Returns (positions, report: the frames corrected, and the mean number of matches of the fits kept)."""
+    from render.io.mesh import vertex_normals
+
+    c = config
+    frames = np.asarray(frames, np.float32)
+    out = np.array(positions, np.float32, copy=True)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or out.ndim != 3 or len(frames) != len(out):
+        raise InputError(f"pose correction needs frames [T, H, W, 3] for positions [T, V, 3], got frames "
+                         f"{tuple(frames.shape)} and positions {tuple(out.shape)}")
+    t_count, height, width = frames.shape[:3]
+    if abs(width * camera.height - height * camera.width) > 0.01 * width * camera.height:
+        raise InputError(f"pose correction: frames of {width}x{height} do not have the camera's aspect "
+                         f"({camera.width}x{camera.height})")
+    report = {"frames_corrected": 0, "frames": t_count - 1, "matches_mean": 0.0}
+    if t_count < 2:
+        return out, report
+    scale = min(1.0, c.size / max(height, width))
+    h, w = max(1, round(height * scale)), max(1, round(width * scale))
+    video = torch.from_numpy(frames).permute(0, 3, 1, 2)
+    if (h, w) != (height, width):
+        video = F.interpolate(video, size=(h, w), mode="area")
+    cam = camera.resized(w, h)
+    half = c.patch // 2
+
+    # points that frame 0 shows (facing the camera, in front in a z-buffer of 2-pixel cells) and textured
+    v = np.asarray(vertices, np.float64)
+    normals = vertex_normals(v, np.asarray(faces))
+    uv, depth = (x.numpy() for x in cam.project(torch.from_numpy(v)))
+    to_cam = np.asarray(cam.position) - v
+    facing = (normals * to_cam).sum(1) > 0.3 * np.linalg.norm(to_cam, axis=1)
+    inside = (uv[:, 0] >= half) & (uv[:, 0] < w - half) & (uv[:, 1] >= half) & (uv[:, 1] < h - half) & (depth > 0)
+    cw, ch = (w + 1) // 2, (h + 1) // 2
+    cell = np.clip(np.floor(uv[:, 1] / 2), 0, ch - 1).astype(np.int64) * cw + np.clip(np.floor(uv[:, 0] / 2), 0, cw - 1).astype(np.int64)
+    nearest = np.full(cw * ch, np.inf)
+    np.minimum.at(nearest, cell[inside], depth[inside])
+    seen = facing & inside & (depth < nearest[cell] + 0.03)
+    feat0, texture = _features(video[0], c.patch)
+    pix0 = np.floor(uv).astype(np.int64)
+    flat0 = np.clip(pix0[:, 1], 0, h - 1) * w + np.clip(pix0[:, 0], 0, w - 1)
+    chosen = np.nonzero(seen & (texture.numpy()[flat0] > c.min_texture))[0]
+    if len(chosen) < c.min_matches:
+        return out, report
+    if len(chosen) > c.points:
+        chosen = np.sort(np.random.default_rng(c.seed).choice(chosen, c.points, replace=False))
+    templates = feat0[:, torch.from_numpy(flat0[chosen])].T.reshape(-1, 3, c.patch, c.patch).contiguous()
+    rest = v[chosen]
+    within = uv[chosen] - pix0[chosen]  # where in its template's centre pixel each point projects
+    rest_normals = normals[chosen]
+    pos = np.asarray(cam.position)
+    matches_total = fits = 0
+    for t in range(1, t_count):
+        frame = np.asarray(out[t], np.float64)
+        # the correlations once per frame, over the box the search windows can reach
+        reach = cam.project(torch.from_numpy(frame[chosen]))[0].numpy()
+        margin = 2 * c.radius
+        box = (int(np.clip(np.floor(reach[:, 0].min()) - margin, 0, w - 1)), int(np.clip(np.ceil(reach[:, 0].max()) + margin, 1, w)),
+               int(np.clip(np.floor(reach[:, 1].min()) - margin, 0, h - 1)), int(np.clip(np.ceil(reach[:, 1].max()) + margin, 1, h)))
+        ncc_map = _correlations(templates, video[t], box)
+        corrected = False
+        for _ in range(c.rounds):
+            q = frame[chosen]
+            a, b = rest - rest.mean(0), q - q.mean(0)
+            rot = rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy()
+            still = ((rest_normals @ rot.T) * (pos - q)).sum(1) > 0  # still facing the camera
+            centres = np.floor(cam.project(torch.from_numpy(q))[0].numpy()).astype(np.int64)
+            px, ncc = _best_in_window(ncc_map, box, centres, c.radius)
+            ok = still & (ncc > c.min_ncc)
+            if ok.sum() < c.min_matches:
+                break
+            centre = frame.mean(0)
+            rot_c, shift, before, after = fit_correction(q[ok], px[ok] + within[ok], centre, cam, c.iterations,
+                                                         c.huber_px)
+            if not after < (1 - c.min_gain) * before:
+                break
+            frame = (frame - centre) @ rot_c.T + centre + shift
+            corrected = True
+            matches_total, fits = matches_total + int(ok.sum()), fits + 1
+        if corrected:
+            out[t] = frame
+            report["frames_corrected"] += 1
+    report["matches_mean"] = matches_total / max(fits, 1)
+    return out, report

@@ -1,0 +1,166 @@
+"""Pose correction after the network (feedforward/pose.py): the rigid fit, the patch matching, and the whole
+step on a rendered turning sphere, through the predictor and the benchmark."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from feedforward.model import MotionNetwork, NetworkConfig
+from feedforward.pose import PoseCorrection, _best_in_window, _correlations, _rodrigues, correct_poses, fit_correction
+from feedforward.predict import MotionPredictor
+from regularizers.arap import rotation_from_covariance
+from render.camera import default_camera
+from render.errors import InputError
+
+SIZE = 128
+
+
+def _project(camera, points):
+    return camera.project(torch.as_tensor(points, dtype=torch.float64))[0].numpy()
+
+
+def _angle(rot):
+    return math.degrees(math.acos(np.clip((np.trace(rot) - 1) / 2, -1, 1)))
+
+
+def _best_rotation(ref, target):
+    a, b = ref - ref.mean(0), target - target.mean(0)
+    return rotation_from_covariance(torch.from_numpy((a.T @ b).astype(np.float64)), 1e-12).numpy()
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.2])
+def test_fit_recovers_a_rigid_correction_from_its_projections(outliers):
+    """Exact projections of moved points give back the rotation and the image-plane translation; the Huber
+    cost keeps a fifth of wild matches from pulling it away."""
+    rng = np.random.default_rng(0)
+    cam = default_camera(128, 128)
+    points = rng.uniform(-0.4, 0.4, (300, 3))
+    centre = points.mean(0)
+    rot = _rodrigues(np.array([0.12, -0.2, 0.07]))
+    right, up, _ = cam.basis()
+    shift = 0.03 * right - 0.02 * up
+    targets = _project(cam, (points - centre) @ rot.T + centre + shift)
+    bad = rng.random(len(points)) < outliers
+    targets[bad] += rng.uniform(-15, 15, (int(bad.sum()), 2))
+    got_rot, got_shift, before, after = fit_correction(points, targets, centre, cam, iterations=8)
+    assert after < (1e-6 if outliers == 0 else 0.5) * before
+    assert _angle(got_rot @ rot.T) < (1e-4 if outliers == 0 else 0.3)
+    assert np.linalg.norm(got_shift - shift) < (1e-6 if outliers == 0 else 2e-3)
+    assert abs(np.dot(got_shift, cam.basis()[2])) < 1e-12  # never along the camera's axis
+
+
+def test_matching_finds_a_shifted_patch_under_a_change_of_brightness():
+    image = torch.rand(3, 40, 50, generator=torch.Generator().manual_seed(0))
+    moved = torch.roll(image, shifts=(3, -4), dims=(1, 2)) * 0.6 + 0.2  # content moves 3 down, 4 left
+    half = 3
+    centres = np.array([[20, 15], [30, 22], [12, 25]])
+    templates = []
+    for x, y in centres:
+        p = image[:, y - half:y + half + 1, x - half:x + half + 1]
+        p = p - p.mean()
+        templates.append(p / p.norm())
+    box = (0, 50, 0, 40)
+    ncc = _correlations(torch.stack(templates), moved, box)
+    pixels, score = _best_in_window(ncc, box, centres, radius=6)
+    np.testing.assert_array_equal(pixels, centres + [-4, 3])
+    np.testing.assert_allclose(score, 1.0, atol=1e-5)
+    # a search window too small to reach the true place finds something worse
+    _, short = _best_in_window(ncc, box, centres, radius=2)
+    assert (short < 0.9).all()
+
+
+def _turning_sphere(angles_deg, textured=True, drift=0.0):
+    """A textured ellipsoid turning about the vertical axis (and drifting right), rendered from the front."""
+    from render.renderer import RenderConfig, Renderer
+
+    m = trimesh.creation.icosphere(subdivisions=4, radius=0.35)
+    v = np.asarray(m.vertices, np.float64) * [1.3, 0.8, 1.0]  # an ellipsoid: the turn shows in depth too
+    f = np.asarray(m.faces, np.int32)
+    if textured:  # smooth noise, no period that a search window could mistake
+        rng = np.random.default_rng(3)
+        noise = sum(np.sin(v @ rng.normal(size=(3, 3)) * rng.uniform(6, 14) + rng.uniform(0, 6.3, 3)) for _ in range(4))
+        colors = np.clip(0.5 + 0.25 * noise, 0.05, 1)
+    else:
+        colors = np.full_like(v, 0.6)
+    gt = np.stack([v @ _rodrigues(np.array([0.0, math.radians(a), 0.0])).T + [drift * i, 0, 0]
+                   for i, a in enumerate(angles_deg)])
+    cam = default_camera(SIZE, SIZE)
+    rgb, _ = Renderer(f, colors.astype(np.float32), RenderConfig(spp=8)).render_numpy(gt.astype(np.float32), cam, seed=1)
+    return v, f, colors, gt, rgb[:, 0], cam
+
+
+def test_correction_recovers_the_turn_that_a_static_prediction_misses():
+    v, f, _, gt, frames, cam = _turning_sphere([0, 5, 10, 15])
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    out, report = correct_poses(frames, v, f, static, cam)
+    assert report["frames_corrected"] == 3 and report["matches_mean"] > 50
+    np.testing.assert_array_equal(out[0], static[0])  # frame 0 is the reference
+    for t in range(1, len(gt)):
+        truth = _best_rotation(v, gt[t])
+        assert _angle(_best_rotation(v, out[t]) @ truth.T) < 0.5 * _angle(truth)
+        # each frame moves rigidly: the prediction's shape is kept
+        d = lambda x: np.linalg.norm(x[::50, None] - x[None, ::50], axis=-1)
+        np.testing.assert_allclose(d(out[t]), d(static[t]), atol=1e-4)
+    err = lambda p: np.mean(np.sum((p - gt) ** 2, -1))
+    assert err(out) < 0.2 * err(static)
+
+
+def test_correction_leaves_a_still_or_plain_video_alone():
+    v, f, _, gt, frames, cam = _turning_sphere([0, 0, 0])
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    out, report = correct_poses(frames, v, f, static, cam)
+    assert report["frames_corrected"] == 0
+    np.testing.assert_array_equal(out, static)
+    # nothing to match on a plain surface: the network's frames stand
+    v, f, _, gt, frames, cam = _turning_sphere([0, 10, 20], textured=False)
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    out, report = correct_poses(frames, v, f, static, cam)
+    assert report["frames_corrected"] == 0
+    np.testing.assert_array_equal(out, static)
+
+
+def test_predictor_applies_the_correction_on_the_frames_it_is_given():
+    """A freshly initialised network predicts the rest pose (zero-initialised heads); with the correction the
+    predictor follows the turn, matched on the full-size frames while the network sees its own size."""
+    v, f, colors, gt, frames, cam = _turning_sphere([0, 6, 12])
+    torch.manual_seed(0)
+    model = MotionNetwork(NetworkConfig(width=32, heads=2, shape_tokens=8, shape_layers=1, blocks=1, points=64,
+                                        fourier_freqs=4, image_size=32, patch=8))
+    plain = MotionPredictor(model).predict_normalized(frames, v, f, colors)
+    predictor = MotionPredictor(model, pose_correction=PoseCorrection())
+    small = torch.nn.functional.interpolate(torch.from_numpy(frames).permute(0, 3, 1, 2), size=(32, 32),
+                                            mode="area").permute(0, 2, 3, 1).numpy()
+    out = predictor.predict_normalized(small, v, f, colors, default_camera(32, 32), pose_frames=frames)
+    assert predictor.pose_report["frames_corrected"] == 2
+    err = lambda p: np.mean(np.sum((p - gt) ** 2, -1))
+    assert err(out) < 0.3 * err(plain)
+
+
+def test_benchmark_records_the_correction(tmp_path):
+    from refine import benchmark as B
+
+    rows = B.run(["raw"], tmp_path / "b", size=40, samples=2000, assets_dir=None, quick=True, quiet=True,
+                 pose_correction=True)
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["pose_correction"] == PoseCorrection().to_dict()
+    assert all(np.isfinite(r["metrics"]["rec_mse"]) for r in rows)
+
+
+@pytest.mark.parametrize("field, value, message", [("patch", 6, "patch must be odd"), ("radius", 0, "radius"),
+                                                   ("min_gain", 1.5, "min_gain"), ("min_ncc", float("nan"), "min_ncc"),
+                                                   ("size", True, "size")])
+def test_bad_settings_are_refused(field, value, message):
+    with pytest.raises(InputError, match=message):
+        PoseCorrection(**{field: value})
+
+
+def test_frames_that_do_not_fit_the_positions_or_the_camera_are_refused():
+    v = np.zeros((4, 3), np.float32)
+    with pytest.raises(InputError, match="frames"):
+        correct_poses(np.zeros((3, 16, 16, 3)), v, np.array([[0, 1, 2]]), np.zeros((2, 4, 3)), default_camera(16, 16))
+    with pytest.raises(InputError, match="aspect"):
+        correct_poses(np.zeros((2, 16, 32, 3)), v, np.array([[0, 1, 2]]), np.zeros((2, 4, 3)), default_camera(16, 16))
