@@ -332,6 +332,9 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
     torch.set_flush_denormal(True)  # see render.console.run_cli: denormals slow the image losses ~10x
     config = config or CommandConfig()
     rcfg = refine_config or RefineConfig()
+    if config.pose_correction and rcfg.mode == "retarget":
+        raise InputError("--pose-correction matches the mesh's own points in the video; with --mode retarget the "
+                         "mesh is another object")
     console = console or make_console(config.quiet)
     out = Path(config.out)
     from feedforward.checkpoint import checkpoint_files

@@ -213,6 +213,7 @@ BAD = [
     (["{video}", "--mesh", "{mesh}", "--w-arap", "nan"], "w_arap"),
     (["{video}", "--mesh", "{mesh}", "--align", "sideways"], "align"),
     (["{video}", "--mesh", "{mesh}", "--mode", "dance"], "mode"),
+    (["{video}", "--mesh", "{mesh}", "--mode", "retarget", "--pose-correction"], "another object"),
     (["{video}", "--mesh", "{mesh}", "--fps", "-1"], "fps"),
     (["{video}", "--mesh", "{mesh}", "--camera", "{corrupt}"], "camera"),
     (["{video}", "{video}", "--mesh", "{mesh}"], "camera"),
