@@ -107,12 +107,14 @@ class MotionPredictor:
 
     @torch.no_grad()
     def predict_normalized(self, frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
-                           camera: Camera | None = None, track=None, pose_frames: np.ndarray | None = None) -> np.ndarray:
+                           camera: Camera | None = None, track=None, pose_frames: np.ndarray | None = None,
+                           pose_camera: Camera | None = None) -> np.ndarray:
         """Shape: frames [T, H, W, 3] in [0, 1]; vertices [V, 3] in the normalised cube -> [T, V, 3].
 
         ``track(iterable, total, description)`` (optional) wraps the loop over windows for a progress bar.
         With :attr:`pose_correction`, each frame's rigid motion is then corrected against ``pose_frames``
-        (the same video at any resolution of the same aspect, e.g. the input's own; default ``frames``).
+        (the same video at any resolution, e.g. the input's own; default ``frames``) seen by ``pose_camera``
+        (default ``camera``; any resolution of those frames' aspect).
 
         A mesh whose file splits vertices at seams is welded first (:func:`render.io.mesh.weld`): the network
         sees the surface's smooth normals, as in training, and duplicates get one position."""
@@ -121,7 +123,8 @@ class MotionPredictor:
         welded = weld(vertices, faces)
         if not welded.identity:
             pred = self.predict_normalized(frames, np.asarray(vertices)[welded.first], welded.faces,
-                                           welded.reduce(np.asarray(colors, np.float32)), camera, track, pose_frames)
+                                           welded.reduce(np.asarray(colors, np.float32)), camera, track, pose_frames,
+                                           pose_camera)
             return welded.expand(pred)
         c = self.model.config
         camera = camera or default_camera(c.image_size, c.image_size)
@@ -151,7 +154,7 @@ class MotionPredictor:
         self.pose_report = None
         if self.pose_correction is not None:
             out, self.pose_report = correct_poses(frames if pose_frames is None else pose_frames, vertices, faces,
-                                                  out, camera, self.pose_correction)
+                                                  out, pose_camera or camera, self.pose_correction)
         return out
 
     def predict(self, frames: np.ndarray, mesh: Mesh, camera: Camera | None = None) -> np.ndarray:

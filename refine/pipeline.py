@@ -408,7 +408,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         net_cam = views[0].camera.resized(image, image)
         net_frames = _resized_float(frames0, image, image)
         raw = predictor.predict_normalized(net_frames, aligned, mesh.faces, mesh.colors, net_cam, track=track,
-                                           pose_frames=views[0].frames)
+                                           pose_frames=views[0].frames, pose_camera=views[0].camera)
         lap("predict")
 
         # refinement

@@ -164,3 +164,23 @@ def test_frames_that_do_not_fit_the_positions_or_the_camera_are_refused():
         correct_poses(np.zeros((3, 16, 16, 3)), v, np.array([[0, 1, 2]]), np.zeros((2, 4, 3)), default_camera(16, 16))
     with pytest.raises(InputError, match="aspect"):
         correct_poses(np.zeros((2, 16, 32, 3)), v, np.array([[0, 1, 2]]), np.zeros((2, 4, 3)), default_camera(16, 16))
+
+
+def test_predictor_matches_on_a_wide_view_with_its_own_camera():
+    """The network sees a square image; the correction matches on the input's own wide frames and camera."""
+    from render.renderer import RenderConfig, Renderer
+
+    v, f, colors, gt, _, _ = _turning_sphere([0, 8])
+    wide = default_camera(128, 80)
+    rgb, _ = Renderer(f, colors.astype(np.float32), RenderConfig(spp=8)).render_numpy(gt.astype(np.float32), wide, seed=1)
+    torch.manual_seed(0)
+    model = MotionNetwork(NetworkConfig(width=32, heads=2, shape_tokens=8, shape_layers=1, blocks=1, points=64,
+                                        fourier_freqs=4, image_size=32, patch=8))
+    predictor = MotionPredictor(model, pose_correction=PoseCorrection())
+    square = np.zeros((2, 32, 32, 3), np.float32)
+    with pytest.raises(InputError, match="aspect"):  # the network's square camera does not fit wide frames
+        predictor.predict_normalized(square, v, f, colors, default_camera(32, 32), pose_frames=rgb[:, 0])
+    out = predictor.predict_normalized(square, v, f, colors, default_camera(32, 32), pose_frames=rgb[:, 0], pose_camera=wide)
+    assert predictor.pose_report["frames_corrected"] == 1
+    truth = _best_rotation(v, gt[1])
+    assert _angle(_best_rotation(v, out[1]) @ truth.T) < 0.5 * _angle(truth)
