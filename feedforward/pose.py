@@ -221,7 +221,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     if len(chosen) > c.points:
         chosen = np.sort(np.random.default_rng(c.seed).choice(chosen, c.points, replace=False))
     templates = feat0[:, torch.from_numpy(flat0[chosen])].T.reshape(-1, 3, c.patch, c.patch).contiguous()
-    rest = v[chosen]
+    rest_centred = v[chosen] - v[chosen].mean(0)
     within = uv[chosen] - pix0[chosen]  # where in its template's centre pixel each point projects
     rest_normals = normals[chosen]
     pos = np.asarray(cam.position)
@@ -237,8 +237,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         corrected = False
         for _ in range(c.rounds):
             q = frame[chosen]
-            a, b = rest - rest.mean(0), q - q.mean(0)
-            rot = rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy()
+            rot = rotation_from_covariance(torch.from_numpy(rest_centred.T @ (q - q.mean(0))), 1e-12).numpy()
             still = ((rest_normals @ rot.T) * (pos - q)).sum(1) > 0  # still facing the camera
             centres = np.floor(cam.project(torch.from_numpy(q))[0].numpy()).astype(np.int64)
             px, ncc = _best_in_window(ncc_map, box, centres, c.radius)

@@ -428,10 +428,8 @@ def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only,
         (tmp / "table.md").write_text(table + "\n")
         summary = {"rows": rows, "size": size, "samples": samples, "input": "shaded" if shaded else "unlit"}
         summary |= {"checkpoint": record} if record else {}
-        if pose_correction:
-            from feedforward.pose import PoseCorrection
-
-            summary["pose_correction"] = PoseCorrection().to_dict()
+        if pose_correction:  # the settings of the predictor that ran
+            summary["pose_correction"] = _PREDICTORS["raw"].pose_correction.to_dict()
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
         plot(rows, tmp / "plot.png")
     print(table)
