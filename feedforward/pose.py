@@ -9,9 +9,14 @@ axis, never along it) to those matches by robust Gauss-Newton on the reprojectio
 kept only where it explains the matches clearly better than none; otherwise the network's frame stands.
 The non-rigid part of the network's prediction moves with the correction, unchanged.
 
-It is an estimator of five numbers per frame, not an optimisation of the mesh: 8-25 ms a frame on this CPU
-on the benchmark's clips (docs/network.md, "Pose correction"). Its settings were chosen on clips of the
-held-out families that are not benchmark cases (``tests/benchmarks/pose_errors.py --set dev``).
+Each frame-0 patch is warped by the frame's current pose estimate before matching (the map of the surface's
+tangent plane from frame t's image to frame 0's), so that a turned surface is still recognised. Each frame
+also starts from the previous frame's correction carried over, beside the network's own frame; the carried
+start is kept where clearly more points support its result.
+
+It is an estimator of five numbers per frame, not an optimisation of the mesh (docs/network.md, "Pose
+correction", for its cost on this CPU). Its settings were chosen on clips of the held-out families that are
+not benchmark cases (``tests/benchmarks/pose_errors.py --set dev``).
 """
 
 from __future__ import annotations
@@ -27,6 +32,9 @@ from render.camera import Camera
 from render.errors import InputError, check_integer_fields
 
 from regularizers.arap import rotation_from_covariance
+
+
+LOSSES = ("cauchy", "huber")
 
 
 @dataclass(frozen=True)
@@ -48,13 +56,22 @@ class PoseCorrection:
     min_matches: int = 20
     """Matches a frame needs before it is corrected at all."""
     min_gain: float = 0.2
-    """A correction is kept only where it lowers the robust reprojection cost of the matches by this fraction."""
+    """A correction is kept only where it lowers the robust reprojection cost of the matches by this fraction,
+    and the carried start only where it is this fraction less unsupported than the network's."""
     rounds: int = 3
     """Match-and-fit rounds per frame (each from the frame as the previous round left it)."""
     iterations: int = 6
     """Gauss-Newton iterations per fit."""
-    huber_px: float = 1.0
-    """Huber threshold of the reprojection error, in pixels at ``size``."""
+    loss: str = "cauchy"
+    """Robust loss of the reprojection error: cauchy or huber."""
+    robust_px: float = 2.0
+    """Scale of the robust loss, in pixels at ``size``."""
+    warp: bool = True
+    """Warp each frame-0 patch by the frame's current pose estimate before matching it."""
+    carry: bool = True
+    """Also start each frame from the previous frame's correction, kept where clearly more points support it."""
+    support_px: float = 3.0
+    """Distance from its match beyond which a point does not support a pose, in pixels at ``size``."""
     seed: int = 0
     """Seed of the choice of points."""
 
@@ -64,8 +81,13 @@ class PoseCorrection:
                                     "seed": (0, 2**63 - 1)}, lambda name: f"pose correction {name}")
         if self.patch % 2 == 0:
             raise InputError(f"pose correction patch must be odd, got {self.patch}")
+        if self.loss not in LOSSES:
+            raise InputError(f"pose correction loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
+        for name in ("warp", "carry"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"pose correction {name} must be true or false, got {getattr(self, name)!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("min_texture", 0.0, math.inf), ("min_gain", 0.0, 1.0),
-                             ("huber_px", 1e-6, math.inf)):
+                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf)):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
                 raise InputError(f"pose correction {name} must be a number in [{lo}, {hi}], got {value!r}")
@@ -128,15 +150,69 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
 
 
-def _huber(r: np.ndarray, delta: float) -> float:
-    return float(np.where(r < delta, 0.5 * r * r, delta * (r - 0.5 * delta)).sum())
+def _robust_cost(r: np.ndarray, scale: float, loss: str) -> float:
+    """Sum of the robust loss of the distances ``r`` [N]."""
+    if loss == "cauchy":
+        return float((0.5 * scale * scale * np.log1p((r / scale) ** 2)).sum())
+    return float(np.where(r < scale, 0.5 * r * r, scale * (r - 0.5 * scale)).sum())
+
+
+def _robust_weights(r: np.ndarray, scale: float, loss: str) -> np.ndarray:
+    """The iteratively reweighted least-squares weights of :func:`_robust_cost` (its derivative over r)."""
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (r / scale) ** 2)
+    return np.where(r < scale, 1.0, scale / np.maximum(r, 1e-12))
+
+
+def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents orthogonal to each unit normal [N, 3] and to each other."""
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    first = np.cross(normals, helper)
+    first /= np.linalg.norm(first, axis=1, keepdims=True)
+    return first, np.cross(normals, first)
+
+
+def warped_templates(image0: torch.Tensor, camera: Camera, points: np.ndarray, tangents: tuple[np.ndarray, np.ndarray],
+                     moved: np.ndarray | None, patch: int) -> torch.Tensor:
+    """The ``patch``-pixel square of frame 0 (``image0`` [3, H, W], seen by ``camera``) around each surface point
+    [N, 3], resampled (bilinear, zeros outside) as frame t would show it: a pixel step in frame t maps back to
+    frame 0 by the local linear map of the surface's tangent plane under the rigid motion from ``points`` to
+    ``moved`` [N, 3] (the frame's current estimate; None: unwarped). Each is centred on its point's exact
+    projection, zero-mean and unit-norm over its values. -> [N, 3, patch, patch]."""
+    n = len(points)
+    eps = 1e-3
+    steps = np.stack([points, points + eps * tangents[0], points + eps * tangents[1]])
+    uv0 = camera.project(torch.from_numpy(steps))[0].numpy()
+    jac = np.broadcast_to(np.eye(2), (n, 2, 2))
+    if moved is not None:
+        a, b = points - points.mean(0), moved - moved.mean(0)
+        rot = rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy()
+        uvt = camera.project(torch.from_numpy((steps - points.mean(0)) @ rot.T + moved.mean(0)))[0].numpy()
+        a0 = np.stack([uv0[1] - uv0[0], uv0[2] - uv0[0]], -1) / eps  # [N, 2, 2]: tangent -> frame-0 pixels
+        at = np.stack([uvt[1] - uvt[0], uvt[2] - uvt[0]], -1) / eps  # tangent -> frame-t pixels
+        # seen edge-on in either frame, the map is unreliable: such a point keeps its unwarped patch
+        ok = np.abs(np.linalg.det(at)) > 0.05 * np.abs(np.linalg.det(a0))
+        inverse = np.linalg.inv(np.where(ok[:, None, None], at, np.eye(2)))
+        jac = np.where(ok[:, None, None], a0 @ inverse, jac)
+    half = patch // 2
+    offsets = np.arange(-half, half + 1, dtype=np.float64)
+    grid = np.stack(np.meshgrid(offsets, offsets, indexing="xy"), -1).reshape(-1, 2)  # [p p, (column, row)]
+    where = uv0[0][:, None, :] + (jac @ grid.T).transpose(0, 2, 1)  # [N, p p, 2] frame-0 pixels
+    height, width = image0.shape[1:]
+    g = torch.from_numpy(np.stack([where[..., 0] / width * 2 - 1, where[..., 1] / height * 2 - 1], -1)).to(image0.dtype)
+    values = F.grid_sample(image0[None], g.view(1, n, patch * patch, 2), mode="bilinear", padding_mode="zeros",
+                           align_corners=False)[0]  # [3, N, p p]
+    t = values.permute(1, 0, 2).reshape(n, -1)
+    t = t - t.mean(1, keepdim=True)
+    return (t / t.norm(dim=1, keepdim=True).clamp_min(1e-6)).view(n, 3, patch, patch).contiguous()
 
 
 def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, camera: Camera, iterations: int = 6,
-                   huber_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, float, float]:
+                   robust_px: float = 2.0, loss: str = "cauchy") -> tuple[np.ndarray, np.ndarray, float, float]:
     """The rigid correction (rotation R about ``centre``, translation t across the camera's axis) that moves
     ``points`` [N, 3] so that they project onto ``targets`` [N, 2] (pixels of ``camera``), by iteratively
-    reweighted Gauss-Newton on the Huber reprojection error. Returns (R, t, cost before, cost after)."""
+    reweighted Gauss-Newton on the robust reprojection error (``loss`` of scale ``robust_px``). Returns (R, t,
+    cost before, cost after)."""
     right, up, forward = camera.basis()
     basis = np.stack([right, up, forward])  # world -> camera axes
     across = np.stack([right, up], 1)  # [3, 2]: the translation's two directions
@@ -152,7 +228,7 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
 
     rot, shift = np.eye(3), np.zeros(3)
     _, _, uv = project(rot, shift)
-    before = _huber(np.linalg.norm(uv - targets, axis=1), huber_px)
+    before = _robust_cost(np.linalg.norm(uv - targets, axis=1), robust_px, loss)
     for _ in range(iterations):
         a, cam, uv = project(rot, shift)
         r = (uv - targets)  # [N, 2]
@@ -163,20 +239,21 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
         d_world = d_uv @ basis  # [N, 2, 3]
         jac = np.concatenate([d_world @ -_skew(a), d_world @ across], -1).reshape(-1, 5)  # rotation (left), shift
         norm = np.linalg.norm(r, axis=1)
-        w = np.repeat(np.where(norm < huber_px, 1.0, huber_px / np.maximum(norm, 1e-12)), 2)
+        w = np.repeat(_robust_weights(norm, robust_px, loss), 2)
         lhs = jac.T @ (w[:, None] * jac) + 1e-9 * np.eye(5)
         step = -np.linalg.solve(lhs, jac.T @ (w * r.reshape(-1)))
         rot = _rodrigues(step[:3]) @ rot
         shift = shift + across @ step[3:]
     _, _, uv = project(rot, shift)
-    return rot, shift, before, _huber(np.linalg.norm(uv - targets, axis=1), huber_px)
+    return rot, shift, before, _robust_cost(np.linalg.norm(uv - targets, axis=1), robust_px, loss)
 
 
 def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, positions: np.ndarray, camera: Camera,
                   config: PoseCorrection = PoseCorrection()) -> tuple[np.ndarray, dict]:
     """``positions`` [T, V, 3] (frame 0 = ``vertices``, the reference) with each later frame's rigid motion
     corrected against ``frames`` [T, H, W, 3] in [0, 1], seen by ``camera`` (any resolution of the frames'
-    aspect). Returns (positions, report: the frames corrected, and the mean number of matches of the fits kept)."""
+    aspect). Returns (positions, report: the frames corrected, the mean number of matches of the fits kept, and
+    the frames whose carried start was kept)."""
     from render.io.mesh import vertex_normals
 
     c = config
@@ -189,7 +266,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     if abs(width * camera.height - height * camera.width) > 0.01 * width * camera.height:
         raise InputError(f"pose correction: frames of {width}x{height} do not have the camera's aspect "
                          f"({camera.width}x{camera.height})")
-    report = {"frames_corrected": 0, "frames": t_count - 1, "matches_mean": 0.0}
+    report = {"frames_corrected": 0, "frames": t_count - 1, "matches_mean": 0.0, "frames_carried": 0}
     if t_count < 2:
         return out, report
     scale = min(1.0, c.size / max(height, width))
@@ -212,7 +289,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     nearest = np.full(cw * ch, np.inf)
     np.minimum.at(nearest, cell[inside], depth[inside])
     seen = facing & inside & (depth < nearest[cell] + 0.03)
-    feat0, texture = _features(video[0], c.patch)
+    _, texture = _features(video[0], c.patch)
     pix0 = np.floor(uv).astype(np.int64)
     flat0 = np.clip(pix0[:, 1], 0, h - 1) * w + np.clip(pix0[:, 0], 0, w - 1)
     chosen = np.nonzero(seen & (texture.numpy()[flat0] > c.min_texture))[0]
@@ -220,40 +297,76 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         return out, report
     if len(chosen) > c.points:
         chosen = np.sort(np.random.default_rng(c.seed).choice(chosen, c.points, replace=False))
-    templates = feat0[:, torch.from_numpy(flat0[chosen])].T.reshape(-1, 3, c.patch, c.patch).contiguous()
-    rest_centred = v[chosen] - v[chosen].mean(0)
-    within = uv[chosen] - pix0[chosen]  # where in its template's centre pixel each point projects
+    points = v[chosen]
+    rest_centred = points - points.mean(0)
     rest_normals = normals[chosen]
+    tangents = tangent_frames(rest_normals)
+    fixed = None if c.warp else warped_templates(video[0], cam, points, tangents, None, c.patch)
     pos = np.asarray(cam.position)
-    matches_total = fits = 0
-    for t in range(1, t_count):
-        frame = np.asarray(out[t], np.float64)
-        # the correlations once per frame, over the box the search windows can reach
-        reach = cam.project(torch.from_numpy(frame[chosen]))[0].numpy()
-        margin = 2 * c.radius
-        box = (int(np.clip(np.floor(reach[:, 0].min()) - margin, 0, w - 1)), int(np.clip(np.ceil(reach[:, 0].max()) + margin, 1, w)),
-               int(np.clip(np.floor(reach[:, 1].min()) - margin, 0, h - 1)), int(np.clip(np.ceil(reach[:, 1].max()) + margin, 1, h)))
-        ncc_map = _correlations(templates, video[t], box)
-        corrected = False
+
+    def matches(frame, ncc_map, box):
+        """The points as ``frame`` [V, 3] places them, their projections, their matches (the centre of the
+        best pixel near the projection) and which matches count."""
+        q = frame[chosen]
+        rot = rotation_from_covariance(torch.from_numpy(rest_centred.T @ (q - q.mean(0))), 1e-12).numpy()
+        still = ((rest_normals @ rot.T) * (pos - q)).sum(1) > 0  # still facing the camera
+        proj = cam.project(torch.from_numpy(q))[0].numpy()
+        px, ncc = _best_in_window(ncc_map, box, np.floor(proj).astype(np.int64), c.radius)
+        return q, proj, px + 0.5, still & (ncc > c.min_ncc)
+
+    def fit_rounds(frame, ncc_map, box):
+        """Match-and-fit rounds from ``frame``, each kept only where it lowers the cost by ``min_gain``.
+        -> (frame, whether any was kept, the match counts of the fits kept)."""
+        kept = []
         for _ in range(c.rounds):
-            q = frame[chosen]
-            rot = rotation_from_covariance(torch.from_numpy(rest_centred.T @ (q - q.mean(0))), 1e-12).numpy()
-            still = ((rest_normals @ rot.T) * (pos - q)).sum(1) > 0  # still facing the camera
-            centres = np.floor(cam.project(torch.from_numpy(q))[0].numpy()).astype(np.int64)
-            px, ncc = _best_in_window(ncc_map, box, centres, c.radius)
-            ok = still & (ncc > c.min_ncc)
+            q, _, target, ok = matches(frame, ncc_map, box)
             if ok.sum() < c.min_matches:
                 break
             centre = frame.mean(0)
-            rot_c, shift, before, after = fit_correction(q[ok], px[ok] + within[ok], centre, cam, c.iterations,
-                                                         c.huber_px)
+            rot_c, shift, before, after = fit_correction(q[ok], target[ok], centre, cam, c.iterations, c.robust_px,
+                                                         c.loss)
             if not after < (1 - c.min_gain) * before:
                 break
             frame = (frame - centre) @ rot_c.T + centre + shift
-            corrected = True
-            matches_total, fits = matches_total + int(ok.sum()), fits + 1
+            kept.append(int(ok.sum()))
+        return frame, bool(kept), kept
+
+    def unsupported(frame, ncc_map, box):
+        """Mean squared distance of the points from their matches, each capped at ``support_px`` (a point
+        without a match counts as capped): lower is a pose that more points support."""
+        _, proj, target, ok = matches(frame, ncc_map, box)
+        d2 = np.minimum(((proj - target) ** 2).sum(1), c.support_px ** 2)
+        return float(np.where(ok, d2, c.support_px ** 2).mean())
+
+    matches_total = fits = 0
+    previous = None  # the previous frame's kept correction (rotation about the centroid, centroid shift)
+    for t in range(1, t_count):
+        net = np.asarray(out[t], np.float64)
+        starts = [net]
+        if c.carry and previous is not None:
+            centroid = net.mean(0)
+            starts.append((net - centroid) @ previous[0].T + centroid + previous[1])
+        # the correlations once per frame, over the box the search windows can reach from either start, with
+        # the patches warped by the latest estimate (the carried one when there is one)
+        reach = np.concatenate([cam.project(torch.from_numpy(f[chosen]))[0].numpy() for f in starts])
+        margin = 2 * c.radius
+        box = (int(np.clip(np.floor(reach[:, 0].min()) - margin, 0, w - 1)), int(np.clip(np.ceil(reach[:, 0].max()) + margin, 1, w)),
+               int(np.clip(np.floor(reach[:, 1].min()) - margin, 0, h - 1)), int(np.clip(np.ceil(reach[:, 1].max()) + margin, 1, h)))
+        templates = fixed if fixed is not None else warped_templates(video[0], cam, points, tangents,
+                                                                      starts[-1][chosen], c.patch)
+        ncc_map = _correlations(templates, video[t], box)
+        frame, corrected, kept = fit_rounds(net, ncc_map, box)
+        if len(starts) > 1:
+            carried, _, kept_carried = fit_rounds(starts[1], ncc_map, box)
+            if unsupported(carried, ncc_map, box) < (1 - c.min_gain) * unsupported(frame, ncc_map, box):
+                frame, corrected, kept = carried, True, kept_carried
+                report["frames_carried"] += 1
+        previous = None
         if corrected:
             out[t] = frame
             report["frames_corrected"] += 1
+            matches_total, fits = matches_total + sum(kept), fits + len(kept)
+            a, b = net - net.mean(0), frame - frame.mean(0)
+            previous = (rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy(), frame.mean(0) - net.mean(0))
     report["matches_mean"] = matches_total / max(fits, 1)
     return out, report

@@ -223,14 +223,14 @@ class ConvStackBackbone(FeatureBackbone):
 
 
 def network_encoder_backbone(checkpoint: str | Path | None = None) -> ConvStackBackbone:
-    """The convolutional image encoder of a feed-forward checkpoint (default: the default checkpoint, motion_shaded), frozen."""
+    """The convolutional image encoder of a feed-forward checkpoint (default: motion_shaded), frozen."""
     from feedforward.checkpoint import load_model
-    from feedforward.predict import SHIPPED_CHECKPOINT
+    from feedforward.predict import SHADED_CHECKPOINT
 
-    model, _ = load_model(checkpoint or SHIPPED_CHECKPOINT)
+    model, _ = load_model(checkpoint or SHADED_CHECKPOINT)
     encoder = getattr(model.image_encoder, "net", None)
     if not isinstance(encoder, torch.nn.Sequential):
-        raise ValueError(f"{checkpoint or SHIPPED_CHECKPOINT} has no convolutional image encoder "
+        raise ValueError(f"{checkpoint or SHADED_CHECKPOINT} has no convolutional image encoder "
                          f"({model.config.image_encoder})")
     return ConvStackBackbone(encoder)
 
@@ -253,7 +253,7 @@ def parse_perceptual_spec(spec: str) -> tuple[str, list[str]]:
 
 def perceptual_from_spec(spec: str | None) -> torch.nn.Module:
     """A per-image distance module [B, 3, H, W] x 2 -> [B] from a short spec: ``filterbank`` (default),
-    ``network[:CHECKPOINT]`` (the feed-forward network's image encoder, default the shipped checkpoint) or
+    ``network[:CHECKPOINT]`` (the feed-forward network's image encoder, default motion_shaded) or
     ``lpips:VGG_PATH[,LIN_PATH]``."""
     kind, files = parse_perceptual_spec(spec or "filterbank")
     if kind == "filterbank":

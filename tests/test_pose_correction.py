@@ -10,7 +10,8 @@ import torch
 import trimesh
 
 from feedforward.model import MotionNetwork, NetworkConfig
-from feedforward.pose import PoseCorrection, _best_in_window, _correlations, _rodrigues, correct_poses, fit_correction
+from feedforward.pose import (PoseCorrection, _best_in_window, _correlations, _robust_cost, _robust_weights, _rodrigues,
+                              correct_poses, fit_correction, tangent_frames, warped_templates)
 from feedforward.predict import MotionPredictor
 from regularizers.arap import rotation_from_covariance
 from render.camera import default_camera
@@ -32,9 +33,19 @@ def _best_rotation(ref, target):
     return rotation_from_covariance(torch.from_numpy((a.T @ b).astype(np.float64)), 1e-12).numpy()
 
 
-@pytest.mark.parametrize("outliers", [0.0, 0.2])
-def test_fit_recovers_a_rigid_correction_from_its_projections(outliers):
-    """Exact projections of moved points give back the rotation and the image-plane translation; the Huber
+@pytest.mark.parametrize("loss", ["cauchy", "huber"])
+def test_robust_weights_are_the_derivative_of_the_cost(loss):
+    """Iteratively reweighted least squares needs w(r) r = d cost / d r (central differences)."""
+    r = np.array([0.05, 0.7, 1.9, 2.1, 6.0, 40.0])
+    eps = 1e-6
+    slope = np.array([(_robust_cost(np.array([x + eps]), 2.0, loss) - _robust_cost(np.array([x - eps]), 2.0, loss))
+                      / (2 * eps) for x in r])
+    np.testing.assert_allclose(_robust_weights(r, 2.0, loss) * r, slope, rtol=1e-6)
+
+
+@pytest.mark.parametrize("outliers, loss", [(0.0, "cauchy"), (0.2, "cauchy"), (0.2, "huber")])
+def test_fit_recovers_a_rigid_correction_from_its_projections(outliers, loss):
+    """Exact projections of moved points give back the rotation and the image-plane translation; the robust
     cost keeps a fifth of wild matches from pulling it away."""
     rng = np.random.default_rng(0)
     cam = default_camera(128, 128)
@@ -46,7 +57,7 @@ def test_fit_recovers_a_rigid_correction_from_its_projections(outliers):
     targets = _project(cam, (points - centre) @ rot.T + centre + shift)
     bad = rng.random(len(points)) < outliers
     targets[bad] += rng.uniform(-15, 15, (int(bad.sum()), 2))
-    got_rot, got_shift, before, after = fit_correction(points, targets, centre, cam, iterations=8)
+    got_rot, got_shift, before, after = fit_correction(points, targets, centre, cam, iterations=8, loss=loss)
     assert after < (1e-6 if outliers == 0 else 0.5) * before
     assert _angle(got_rot @ rot.T) < (1e-4 if outliers == 0 else 0.3)
     assert np.linalg.norm(got_shift - shift) < (1e-6 if outliers == 0 else 2e-3)
@@ -71,6 +82,33 @@ def test_matching_finds_a_shifted_patch_under_a_change_of_brightness():
     # a search window too small to reach the true place finds something worse
     _, short = _best_in_window(ncc, box, centres, radius=2)
     assert (short < 0.9).all()
+
+
+def test_warped_patches_match_a_turned_surface_better_than_frame_0_patches():
+    """Patches of frame 0 warped by the true motion of a turned ellipsoid correlate with that frame better
+    than unwarped ones, at the points' true projections; warped by no motion they are the unwarped ones."""
+    v, f, _, gt, frames, cam = _turning_sphere([0, 35])
+    from render.io.mesh import vertex_normals
+
+    normals = vertex_normals(v, f)
+    uv, _ = cam.project(torch.from_numpy(gt[1]))
+    toward = (normals @ _rodrigues(np.array([0.0, math.radians(35), 0.0])).T)[:, 2] > 0.6  # well seen in both frames
+    toward &= normals[:, 2] > 0.6
+    ids = np.nonzero(toward)[0][::7]
+    image0, image1 = (torch.from_numpy(frames[i]).permute(2, 0, 1) for i in (0, 1))
+    tangents = tangent_frames(normals[ids])
+    plain = warped_templates(image0, cam, v[ids], tangents, None, 7)
+    np.testing.assert_allclose(warped_templates(image0, cam, v[ids], tangents, v[ids], 7), plain, atol=1e-5)
+    warped = warped_templates(image0, cam, v[ids], tangents, gt[1][ids], 7)
+    centres = np.floor(uv.numpy()[ids]).astype(np.int64)
+    box = (0, SIZE, 0, SIZE)
+
+    def score(templates):
+        ncc = _correlations(templates, image1, box)
+        return float(ncc[torch.arange(len(ids)), torch.from_numpy(centres[:, 1]), torch.from_numpy(centres[:, 0])].mean())
+
+    assert len(ids) > 20
+    assert 1 - score(warped) < 0.25 * (1 - score(plain))  # the mismatch left by the turn falls fourfold
 
 
 def _turning_sphere(angles_deg, textured=True, drift=0.0):
@@ -107,6 +145,21 @@ def test_correction_recovers_the_turn_that_a_static_prediction_misses():
         np.testing.assert_allclose(d(out[t]), d(static[t]), atol=1e-4)
     err = lambda p: np.mean(np.sum((p - gt) ** 2, -1))
     assert err(out) < 0.2 * err(static)
+
+
+def test_carrying_the_previous_correction_follows_a_turn_too_far_for_one_search():
+    """A network that predicts no motion at all, on an ellipsoid turning by 12 degrees a frame: from the
+    network's frame alone the later frames are out of reach of the search; started from the previous frame's
+    correction, the turn is followed to the end."""
+    angles = [0, 12, 24, 36, 48, 60]
+    v, f, _, gt, frames, cam = _turning_sphere(angles)
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    alone, _ = correct_poses(frames, v, f, static, cam, PoseCorrection(carry=False))
+    carried, report = correct_poses(frames, v, f, static, cam)
+    assert report["frames_carried"] >= 2
+    error = lambda out, t: _angle(_best_rotation(v, out[t]) @ _best_rotation(v, gt[t]).T)
+    assert max(error(carried, t) for t in range(1, 6)) < 0.1 * angles[5]
+    assert error(alone, 5) > 0.5 * angles[5]  # alone, the last frame is lost
 
 
 def test_correction_leaves_a_still_or_plain_video_alone():
@@ -152,7 +205,10 @@ def test_benchmark_records_the_correction(tmp_path):
 
 @pytest.mark.parametrize("field, value, message", [("patch", 6, "patch must be odd"), ("radius", 0, "radius"),
                                                    ("min_gain", 1.5, "min_gain"), ("min_ncc", float("nan"), "min_ncc"),
-                                                   ("size", True, "size")])
+                                                   ("size", True, "size"), ("loss", "l2", "loss must be one of"),
+                                                   ("warp", "yes", "warp must be true or false"),
+                                                   ("carry", 1, "carry must be true or false"),
+                                                   ("support_px", 0.0, "support_px")])
 def test_bad_settings_are_refused(field, value, message):
     with pytest.raises(InputError, match=message):
         PoseCorrection(**{field: value})

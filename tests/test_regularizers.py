@@ -335,17 +335,17 @@ def test_perceptual_spec():
         perceptual_from_spec("alexnet")
 
 
-def test_network_encoder_backbone_is_the_shipped_image_encoder_frozen(tmp_path):
+def test_network_encoder_backbone_is_the_shaded_checkpoints_image_encoder_frozen(tmp_path):
     from torch.autograd import gradcheck
 
     from feedforward.checkpoint import load_model
-    from feedforward.predict import SHIPPED_CHECKPOINT
+    from feedforward.predict import SHADED_CHECKPOINT
     from refine.optimize import RefineConfig
     from regularizers.perceptual import ConvStackBackbone
     from render.errors import InputError
 
     lpips = perceptual_from_spec("network")
-    model, _ = load_model(SHIPPED_CHECKPOINT)
+    model, _ = load_model(SHADED_CHECKPOINT)
     x, y = torch.rand(2, 3, 48, 48), torch.rand(2, 3, 48, 48)
     features = lpips.backbone(x)
     assert len(features) == 4 and [f.shape[-1] for f in features] == [24, 12, 6, 3]

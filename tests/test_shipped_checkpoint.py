@@ -21,13 +21,14 @@ def held_out_case():
     return procedural_case(AssetConfig(41, "hexapod", "walk", 24, resolution=40, yaw_deg=30), ["held_out_shape"], 96)
 
 
-def _raw_and_static(case, checkpoint):
-    """Rec MSE of a checkpoint's raw prediction and of the static baseline on ``case``."""
+def _raw_and_static(case, checkpoint, pose_correction=None):
+    """Rec MSE of a checkpoint's raw prediction (the network alone, or with ``pose_correction``) and of the
+    static baseline on ``case``."""
     from feedforward import metrics
     from refine.benchmark import static_method
 
     gt = case.gt.vertices
-    predictor = MotionPredictor.from_checkpoint(checkpoint)
+    predictor = MotionPredictor.from_checkpoint(checkpoint, pose_correction=pose_correction)
     raw = predictor.predict_normalized(case.video, gt[0], case.gt.faces, case.gt.colors)
     return (metrics.trajectory_errors(raw, gt)["rec_mse"], metrics.trajectory_errors(static_method(case), gt)["rec_mse"],
             predictor.model.config)
@@ -38,8 +39,18 @@ def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_ou
     import feedforward.predict as P
 
     raw, static, _ = _raw_and_static(held_out_case, getattr(P, name))
-    # measured: default (motion_shaded) 0.01089, motion_small 0.01098, static 0.01270 (docs/network.md)
+    # the networks alone, measured: default (motion_rigid) 0.0078, motion_small 0.01098, static 0.01270
     assert raw < static, (raw, static)
+
+
+def test_default_feed_forward_stage_beats_the_static_baseline_by_a_third_on_a_held_out_clip(held_out_case):
+    """What the product runs by default (MotionPredictor.from_checkpoint(): the shipped network and the pose
+    correction), against the static baseline on the held-out hexapod walk."""
+    import feedforward.predict as P
+
+    assert P.SHIPPED_CHECKPOINT == P.RIGID_CHECKPOINT and P.DEFAULT_POSE_CORRECTION is not None  # since 2026-12-20
+    raw, static, _ = _raw_and_static(held_out_case, P.SHIPPED_CHECKPOINT, P.DEFAULT_POSE_CORRECTION)
+    assert raw < 0.7 * static, (raw, static)  # measured: 0.00773 against 0.01270 (the network alone 0.00777)
 
 
 def test_pose_checkpoint_beats_the_static_baseline_by_a_fifth_on_a_held_out_clip(held_out_case):
@@ -63,14 +74,13 @@ def test_shaded_checkpoint_beats_the_static_baseline_and_the_unlit_trained_one_o
     Lambertian light: below the static baseline and below motion_small (the same recipe trained on unlit renders)."""
     from copy import deepcopy
 
-    from feedforward.predict import SHADED_CHECKPOINT, SHIPPED_CHECKPOINT, SMALL_CHECKPOINT
+    from feedforward.predict import SHADED_CHECKPOINT, SMALL_CHECKPOINT
     from refine.benchmark import shade_input
 
     case = deepcopy(held_out_case)
     shade_input(case)
     raw, static, _ = _raw_and_static(case, SHADED_CHECKPOINT)
     unlit_trained, _, _ = _raw_and_static(case, SMALL_CHECKPOINT)
-    assert SHIPPED_CHECKPOINT == SHADED_CHECKPOINT  # the default since 2026-12-18
     assert raw < static and raw < unlit_trained, (raw, static, unlit_trained)  # measured: 0.0112, 0.0127, 0.0114
 
 
@@ -134,10 +144,10 @@ def test_pose_correction_lowers_the_rigid_checkpoints_error_on_a_turning_held_ou
     case = procedural_case(AssetConfig(41, "winged", "gallop", 24, resolution=40, yaw_deg=30), ["held_out_motion"], 96)
     gt = case.gt.vertices
     error = lambda pred: metrics.trajectory_errors(pred, gt)["rec_mse"]
-    plain = MotionPredictor.from_checkpoint(RIGID_CHECKPOINT)
+    plain = MotionPredictor.from_checkpoint(RIGID_CHECKPOINT, pose_correction=None)
     corrected = MotionPredictor(plain.model, pose_correction=PoseCorrection())
     args = (case.video, gt[0], case.gt.faces, case.gt.colors)
     raw, fixed = error(plain.predict_normalized(*args)), error(corrected.predict_normalized(*args))
-    # measured: 0.00346 corrected, 0.00450 without, static 0.00626
+    # measured: 0.00344 corrected, 0.00450 without, static 0.00626
     assert fixed < 0.85 * raw and fixed < 0.6 * error(static_method(case)), (fixed, raw)
     assert corrected.pose_report["frames_corrected"] > 10
