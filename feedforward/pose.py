@@ -158,7 +158,7 @@ def _robust_cost(r: np.ndarray, scale: float, loss: str) -> float:
 
 
 def _robust_weights(r: np.ndarray, scale: float, loss: str) -> np.ndarray:
-    """The iteratively reweighted least-squares weights of :func:`_robust_cost` (its derivative over r)."""
+    """The iteratively reweighted least-squares weights of :func:`_robust_cost`: its derivative over r, divided by r."""
     if loss == "cauchy":
         return 1.0 / (1.0 + (r / scale) ** 2)
     return np.where(r < scale, 1.0, scale / np.maximum(r, 1e-12))

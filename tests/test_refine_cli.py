@@ -131,7 +131,7 @@ def test_fast_mode_and_reproducibility(tiny, tmp_path):
     assert np.array_equal(a.vertices, b.vertices)  # seeded
     # the fast mode's frames are the shipped network's, which moves the mesh (not the static baseline)
     assert np.abs(a.vertices[1:] - a.vertices[:1]).max() > 1e-4
-    assert json.loads((tmp_path / "a" / "report.json").read_text())["checkpoint"].endswith("motion_shaded.safetensors")
+    assert json.loads((tmp_path / "a" / "report.json").read_text())["checkpoint"].endswith("motion_rigid.safetensors")
     result = compare([str(tmp_path / "a"), str(tmp_path / "b")])
     assert result["mean_distance"] == 0
     with pytest.raises(Exception):

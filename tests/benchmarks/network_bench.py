@@ -4,10 +4,11 @@
 
 Cases (each in its own process, so that peak RSS is its own): a 12-frame clip with a 5k-vertex mesh
 (FPS = frames / seconds, median of 5 after a warm-up), a 300-frame clip with 5k vertices, and a
-12-frame clip with a 100k-vertex mesh. ``--pose-correction`` adds the correction of feedforward/pose.py,
-matched on 256-pixel frames of noise: every point is textured and matched in every frame, and the matches
-fail, so each frame costs its correlations and one fit (the correlations, computed once a frame, are most
-of the cost of the up to three rounds of a frame that is corrected).
+12-frame clip with a 100k-vertex mesh. ``--pose-correction`` adds the correction of feedforward/pose.py
+(default settings, as the product runs it), matched on 256-pixel frames of noise: every point is textured
+and matched in every frame, and the matches fail, so each frame costs its correlations and one fit; and a
+fourth case where it succeeds: the first 12 frames of a rendered held-out clip (the hexapod's random motion
+of ``pose_errors.py --set dev``, 5.3k vertices, 256 pixels), timed as the network and the correction on it.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import time
 
 CASES = {"12 frames, 5k vertices": (12, 5000), "300 frames, 5k vertices": (300, 5000),
          "12 frames, 100k vertices": (12, 100_000)}
+RENDERED = "12 frames of a rendered held-out clip"
 
 
 def one(name: str, checkpoint: str, pose_correction: bool = False) -> dict:
@@ -32,8 +34,10 @@ def one(name: str, checkpoint: str, pose_correction: bool = False) -> dict:
     from feedforward.predict import MotionPredictor
 
     torch.set_num_threads(2)
-    frames, vertices = CASES[name]
     predictor = MotionPredictor.from_checkpoint(checkpoint, pose_correction=PoseCorrection() if pose_correction else None)
+    if name == RENDERED:
+        return _rendered(predictor)
+    frames, vertices = CASES[name]
     level = {5000: 5, 100_000: 7}[vertices]
     sphere = trimesh.creation.icosphere(level, radius=0.4)
     keep = min(vertices, len(sphere.vertices))
@@ -56,6 +60,38 @@ def one(name: str, checkpoint: str, pose_correction: bool = False) -> dict:
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def _rendered(predictor) -> dict:
+    """The network and the correction on the first 12 frames of a rendered held-out clip (the network sees
+    its own size, the correction the 256-pixel frames)."""
+    from dataclasses import replace
+
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    from refine import benchmark as B
+
+    config, subsets = next((c, s) for c, s in B.evaluation_configs() if (c.family, c.motion) == ("hexapod", "random"))
+    config = replace(config, seed=config.seed + 100, yaw_deg=(config.yaw_deg + 45) % 360)  # as pose_errors.py --set dev
+    case = B.procedural_case(config, subsets, 256)
+    size = predictor.model.config.image_size
+    full = case.video[:12].astype(np.float32)
+    small = F.interpolate(torch.from_numpy(full).permute(0, 3, 1, 2), size=(size, size), mode="area")
+    small = small.permute(0, 2, 3, 1).numpy()
+    gt = case.gt
+    args = (small, gt.vertices[0], gt.faces, gt.colors)
+    predictor.predict_normalized(small[:2], *args[1:], pose_frames=full[:2])
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        predictor.predict_normalized(*args, pose_frames=full)
+        times.append(time.perf_counter() - t0)
+    seconds = float(np.median(times))
+    return {"case": RENDERED, "vertices": int(gt.vertices.shape[1]), "frames": 12, "seconds": seconds,
+            "fps": 12 / seconds, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "report": predictor.pose_report}
+
+
 def main() -> None:
     from feedforward.predict import SHIPPED_CHECKPOINT
 
@@ -68,7 +104,7 @@ def main() -> None:
         print(json.dumps(one(args.one, args.checkpoint, args.pose_correction)))
         return
     print("| case | vertices | seconds | frames per second | peak RSS, MB |\n|---|---|---|---|---|")
-    for name in CASES:
+    for name in [*CASES, RENDERED]:
         out = subprocess.run([sys.executable, __file__, "--one", name, "--checkpoint", args.checkpoint]
                              + (["--pose-correction"] if args.pose_correction else []),
                              capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
