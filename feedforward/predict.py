@@ -23,8 +23,10 @@ from .surface import interpolate, sample_surface
 _CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 SHADED_CHECKPOINT = _CHECKPOINTS / "motion_shaded.safetensors"
 """The small network trained with shading augmentation (``mesh4d-train --shading 0.5``), the default from
-2026-12-18 to 2026-12-19: raw and refined output as good as :data:`SMALL_CHECKPOINT`'s on unlit input and
+2026-12-18: raw and refined output as good as :data:`SMALL_CHECKPOINT`'s on unlit input and
 better on shaded input (docs/network.md); the default image encoder of the ``network`` perceptual loss."""
+SHIPPED_CHECKPOINT = SHADED_CHECKPOINT
+"""The default checkpoint of the predictor, the ``refine`` command and the benchmark."""
 SMALL_CHECKPOINT = _CHECKPOINTS / "motion_small.safetensors"
 """The same recipe trained on unlit renders only: the default until 2026-12-17 (most figures of
 docs/refinement.md start from it)."""
@@ -34,13 +36,11 @@ default (the refinement measured worse from it; docs/network.md)."""
 RIGID_CHECKPOINT = _CHECKPOINTS / "motion_rigid.safetensors"
 """The pose network trained with the rigid-motion loss (``mesh4d-train --pose-loss 1``), without the pose
 head's depth (``--net-pose-depth false``) and with shading augmentation on twice the clips: the lowest raw
-error on the benchmark's held-out procedural clips; with :data:`DEFAULT_POSE_CORRECTION` after it, the
-default since 2026-12-20 (docs/network.md, "Pose correction")."""
-SHIPPED_CHECKPOINT = RIGID_CHECKPOINT
-"""The default checkpoint of the predictor, the ``refine`` command and the benchmark."""
+error on the benchmark's held-out procedural clips, best raw with :data:`DEFAULT_POSE_CORRECTION` after it;
+not the default (docs/network.md, "Pose correction, second version")."""
 DEFAULT_POSE_CORRECTION = PoseCorrection()
-"""The pose correction that :meth:`MotionPredictor.from_checkpoint`, the ``refine`` command and the benchmark
-run after the network unless told otherwise."""
+"""The settings of the pose correction when one is asked for (``refine --pose-correction``,
+``mesh4d-benchmark --pose-correction``)."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:
@@ -104,9 +104,8 @@ class MotionPredictor:
     @classmethod
     def from_checkpoint(cls, path: str | Path = SHIPPED_CHECKPOINT, device: str = "cpu", window: int | None = None,
                         window_stride: int | None = None,
-                        pose_correction: PoseCorrection | None = DEFAULT_POSE_CORRECTION) -> "MotionPredictor":
-        """The network of a checkpoint (default the shipped one) followed by ``pose_correction`` (None: the
-        network alone)."""
+                        pose_correction: PoseCorrection | None = None) -> "MotionPredictor":
+        """The network of a checkpoint (default the shipped one), followed by ``pose_correction`` if given."""
         model, _ = load_model(path, device)
         return cls(model, device, window=window, window_stride=window_stride, pose_correction=pose_correction)
 
