@@ -22,7 +22,7 @@ from .surface import interpolate, sample_surface
 
 _CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 SHADED_CHECKPOINT = _CHECKPOINTS / "motion_shaded.safetensors"
-"""The small network trained with shading augmentation (``mesh4d-train --shading 0.5``), the default from
+"""The small network trained with shading augmentation (``mesh4d-train --shading 0.5``), the default since
 2026-12-18: raw and refined output as good as :data:`SMALL_CHECKPOINT`'s on unlit input and
 better on shaded input (docs/network.md); the default image encoder of the ``network`` perceptual loss."""
 SHIPPED_CHECKPOINT = SHADED_CHECKPOINT

@@ -5,10 +5,10 @@
 Cases (each in its own process, so that peak RSS is its own): a 12-frame clip with a 5k-vertex mesh
 (FPS = frames / seconds, median of 5 after a warm-up), a 300-frame clip with 5k vertices, and a
 12-frame clip with a 100k-vertex mesh. ``--pose-correction`` adds the correction of feedforward/pose.py
-(default settings, as the product runs it), matched on 256-pixel frames of noise: every point is textured
+(default settings), matched on 256-pixel frames of noise: every point is textured
 and matched in every frame, and the matches fail, so each frame costs its correlations and one fit; and a
 fourth case where it succeeds: the first 12 frames of a rendered held-out clip (the hexapod's random motion
-of ``pose_errors.py --set dev``, 5.3k vertices, 256 pixels), timed as the network and the correction on it.
+of ``pose_errors.py --set dev``, 5.4k vertices, 256 pixels), timed as the network (and the correction) on it.
 """
 
 from __future__ import annotations
