@@ -96,13 +96,11 @@ class PoseCorrection:
         return asdict(self)
 
 
-def _features(image: torch.Tensor, patch: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Every pixel's patch (zero-padded), zero-mean over all its values and unit-norm, and its norm before
-    normalising. [3, H, W] -> ([3 patch^2, H W], [H W])."""
+def _patch_norms(image: torch.Tensor, patch: int) -> torch.Tensor:
+    """Norm of every pixel's zero-mean patch (zero-padded, over all its values): how textured it is.
+    [3, H, W] -> [H W]."""
     p = F.unfold(image[None], patch, padding=patch // 2)[0]
-    p = p - p.mean(0, keepdim=True)
-    norm = p.norm(dim=0)
-    return p / norm.clamp_min(1e-6), norm
+    return (p - p.mean(0, keepdim=True)).norm(dim=0)
 
 
 def _correlations(templates: torch.Tensor, image: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
@@ -289,7 +287,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     nearest = np.full(cw * ch, np.inf)
     np.minimum.at(nearest, cell[inside], depth[inside])
     seen = facing & inside & (depth < nearest[cell] + 0.03)
-    _, texture = _features(video[0], c.patch)
+    texture = _patch_norms(video[0], c.patch)
     pix0 = np.floor(uv).astype(np.int64)
     flat0 = np.clip(pix0[:, 1], 0, h - 1) * w + np.clip(pix0[:, 0], 0, w - 1)
     chosen = np.nonzero(seen & (texture.numpy()[flat0] > c.min_texture))[0]
@@ -316,7 +314,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
 
     def fit_rounds(frame, ncc_map, box):
         """Match-and-fit rounds from ``frame``, each kept only where it lowers the cost by ``min_gain``.
-        -> (frame, whether any was kept, the match counts of the fits kept)."""
+        -> (frame, the match counts of the fits kept)."""
         kept = []
         for _ in range(c.rounds):
             q, _, target, ok = matches(frame, ncc_map, box)
@@ -329,7 +327,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
                 break
             frame = (frame - centre) @ rot_c.T + centre + shift
             kept.append(int(ok.sum()))
-        return frame, bool(kept), kept
+        return frame, kept
 
     def unsupported(frame, ncc_map, box):
         """Mean squared distance of the points from their matches, each capped at ``support_px`` (a point
@@ -355,9 +353,10 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         templates = fixed if fixed is not None else warped_templates(video[0], cam, points, tangents,
                                                                       starts[-1][chosen], c.patch)
         ncc_map = _correlations(templates, video[t], box)
-        frame, corrected, kept = fit_rounds(net, ncc_map, box)
+        frame, kept = fit_rounds(net, ncc_map, box)
+        corrected = bool(kept)
         if len(starts) > 1:
-            carried, _, kept_carried = fit_rounds(starts[1], ncc_map, box)
+            carried, kept_carried = fit_rounds(starts[1], ncc_map, box)
             if unsupported(carried, ncc_map, box) < (1 - c.min_gain) * unsupported(frame, ncc_map, box):
                 frame, corrected, kept = carried, True, kept_carried
                 report["frames_carried"] += 1
