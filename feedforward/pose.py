@@ -12,7 +12,9 @@ The non-rigid part of the network's prediction moves with the correction, unchan
 Each frame-0 patch is warped by the frame's current pose estimate before matching (the map of the surface's
 tangent plane from frame t's image to frame 0's), so that a turned surface is still recognised. Each frame
 also starts from the previous frame's correction carried over, beside the network's own frame; the carried
-start is kept where clearly more points support its result.
+start is kept where clearly more points support its result. A correction that moves the mesh off the frame's
+silhouette (more of its vertices projecting onto the background than the network's frame, by a margin) is
+refused: it fitted the matches of a bend, not the frame's pose.
 
 It is an estimator of five numbers per frame, not an optimisation of the mesh (docs/network.md, "Pose
 correction", for its cost on this CPU). Its settings were chosen on clips of the held-out families that are
@@ -72,6 +74,10 @@ class PoseCorrection:
     """Also start each frame from the previous frame's correction, kept where clearly more points support it."""
     support_px: float = 3.0
     """Distance from its match beyond which a point does not support a pose, in pixels at ``size``."""
+    silhouette_slack: float = 0.1
+    """A correction is kept only where the share of the mesh's vertices that project onto the background (off
+    the frame's foreground mask, dilated by one pixel at ``size``) rises by at most this much over the network's
+    frame; 1 turns the check off."""
     seed: int = 0
     """Seed of the choice of points."""
 
@@ -87,7 +93,8 @@ class PoseCorrection:
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"pose correction {name} must be true or false, got {getattr(self, name)!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("min_texture", 0.0, math.inf), ("min_gain", 0.0, 1.0),
-                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf)):
+                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf),
+                             ("silhouette_slack", 0.0, 1.0)):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
                 raise InputError(f"pose correction {name} must be a number in [{lo}, {hi}], got {value!r}")
@@ -247,11 +254,13 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
 
 
 def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, positions: np.ndarray, camera: Camera,
-                  config: PoseCorrection = PoseCorrection()) -> tuple[np.ndarray, dict]:
+                  config: PoseCorrection = PoseCorrection(), masks: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """``positions`` [T, V, 3] (frame 0 = ``vertices``, the reference) with each later frame's rigid motion
     corrected against ``frames`` [T, H, W, 3] in [0, 1], seen by ``camera`` (any resolution of the frames'
-    aspect). Returns (positions, report: the frames corrected, the mean number of matches of the fits kept, and
-    the frames whose carried start was kept)."""
+    aspect), with the foreground ``masks`` [T, H, W] in [0, 1] (default: the frames' non-black pixels, the input
+    contract's background). Returns (positions, report: the frames corrected, the mean number of matches of the
+    fits kept, the frames whose carried start was kept, and the corrections refused because they moved the mesh
+    off the silhouette)."""
     from render.io.mesh import vertex_normals
 
     c = config
@@ -264,7 +273,13 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     if abs(width * camera.height - height * camera.width) > 0.01 * width * camera.height:
         raise InputError(f"pose correction: frames of {width}x{height} do not have the camera's aspect "
                          f"({camera.width}x{camera.height})")
-    report = {"frames_corrected": 0, "frames": t_count - 1, "matches_mean": 0.0, "frames_carried": 0}
+    if masks is not None:
+        masks = np.asarray(masks, np.float32)
+        if masks.shape != frames.shape[:3]:
+            raise InputError(f"pose correction needs masks [T, H, W] of the frames' size {tuple(frames.shape[:3])}, "
+                             f"got {tuple(masks.shape)}")
+    report = {"frames_corrected": 0, "frames": t_count - 1, "matches_mean": 0.0, "frames_carried": 0,
+              "frames_off_silhouette": 0}
     if t_count < 2:
         return out, report
     scale = min(1.0, c.size / max(height, width))
@@ -274,6 +289,11 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         video = F.interpolate(video, size=(h, w), mode="area")
     cam = camera.resized(w, h)
     half = c.patch // 2
+    # foreground at the matching size: any coverage, dilated by a pixel (a mesh that fits projects inside it)
+    fg = torch.from_numpy(masks)[:, None] if masks is not None else (video.amax(1, keepdim=True) > 0.05).float()
+    if tuple(fg.shape[-2:]) != (h, w):
+        fg = F.interpolate(fg, size=(h, w), mode="area")
+    foreground = F.max_pool2d((fg > 0.01).float(), 3, stride=1, padding=1)[:, 0].numpy() > 0.5  # [T, h, w]
 
     # points that frame 0 shows (facing the camera, in front in a z-buffer of 2-pixel cells) and textured
     v = np.asarray(vertices, np.float64)
@@ -336,6 +356,14 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         d2 = np.minimum(((proj - target) ** 2).sum(1), c.support_px ** 2)
         return float(np.where(ok, d2, c.support_px ** 2).mean())
 
+    def off_silhouette(frame, t):
+        """Share of the mesh's vertices (in ``frame`` [V, 3]) that project off frame t's foreground."""
+        p = np.floor(cam.project(torch.from_numpy(frame))[0].numpy()).astype(np.int64)
+        inside = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
+        on = np.zeros(len(p), bool)
+        on[inside] = foreground[t][p[inside, 1], p[inside, 0]]
+        return 1.0 - float(on.mean())
+
     matches_total = fits = 0
     previous = None  # the previous frame's kept correction (rotation about the centroid, centroid shift)
     for t in range(1, t_count):
@@ -353,13 +381,23 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         templates = fixed if fixed is not None else warped_templates(video[0], cam, points, tangents,
                                                                       starts[-1][chosen], c.patch)
         ncc_map = _correlations(templates, video[t], box)
-        frame, kept = fit_rounds(net, ncc_map, box)
-        corrected = bool(kept)
+        own = fit_rounds(net, ncc_map, box)
+        candidates = [own] if own[1] else []  # (frame, kept fits), the preferred one first
         if len(starts) > 1:
-            carried, kept_carried = fit_rounds(starts[1], ncc_map, box)
-            if unsupported(carried, ncc_map, box) < (1 - c.min_gain) * unsupported(frame, ncc_map, box):
-                frame, corrected, kept = carried, True, kept_carried
-                report["frames_carried"] += 1
+            carried = fit_rounds(starts[1], ncc_map, box)
+            if unsupported(carried[0], ncc_map, box) < (1 - c.min_gain) * unsupported(own[0], ncc_map, box):
+                candidates.insert(0, carried)
+        if candidates and c.silhouette_slack < 1:
+            # a rigid correction that moves the mesh off the object's silhouette fitted the matches of a bend or
+            # of a repeated texture, not the frame's pose
+            limit = off_silhouette(net, t) + c.silhouette_slack
+            fitting = [cand for cand in candidates if off_silhouette(cand[0], t) <= limit]
+            report["frames_off_silhouette"] += not fitting
+            candidates = fitting
+        corrected = bool(candidates)
+        if corrected:
+            frame, kept = candidates[0]
+            report["frames_carried"] += frame is not own[0]
         previous = None
         if corrected:
             out[t] = frame

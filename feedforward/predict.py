@@ -22,11 +22,9 @@ from .surface import interpolate, sample_surface
 
 _CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 SHADED_CHECKPOINT = _CHECKPOINTS / "motion_shaded.safetensors"
-"""The small network trained with shading augmentation (``mesh4d-train --shading 0.5``), the default since
-2026-12-18: raw and refined output as good as :data:`SMALL_CHECKPOINT`'s on unlit input and
+"""The small network trained with shading augmentation (``mesh4d-train --shading 0.5``), the default from
+2026-12-18 to 2026-12-20: raw and refined output as good as :data:`SMALL_CHECKPOINT`'s on unlit input and
 better on shaded input (docs/network.md); the default image encoder of the ``network`` perceptual loss."""
-SHIPPED_CHECKPOINT = SHADED_CHECKPOINT
-"""The default checkpoint of the predictor, the ``refine`` command and the benchmark."""
 SMALL_CHECKPOINT = _CHECKPOINTS / "motion_small.safetensors"
 """The same recipe trained on unlit renders only: the default until 2026-12-17 (most figures of
 docs/refinement.md start from it)."""
@@ -36,11 +34,13 @@ default (the refinement measured worse from it; docs/network.md)."""
 RIGID_CHECKPOINT = _CHECKPOINTS / "motion_rigid.safetensors"
 """The pose network trained with the rigid-motion loss (``mesh4d-train --pose-loss 1``), without the pose
 head's depth (``--net-pose-depth false``) and with shading augmentation on twice the clips: the lowest raw
-error on the benchmark's held-out procedural clips, best raw with :data:`DEFAULT_POSE_CORRECTION` after it;
-not the default (docs/network.md, "Pose correction, second version")."""
+error on the benchmark's held-out procedural clips; with :data:`DEFAULT_POSE_CORRECTION` after it, the
+default since 2026-12-20 (docs/network.md, "The default since 2026-12-20")."""
+SHIPPED_CHECKPOINT = RIGID_CHECKPOINT
+"""The default checkpoint of the predictor, the ``refine`` command and the benchmark."""
 DEFAULT_POSE_CORRECTION = PoseCorrection()
-"""The settings of the pose correction when one is asked for (``refine --pose-correction``,
-``mesh4d-benchmark --pose-correction``)."""
+"""The pose correction that :meth:`MotionPredictor.from_checkpoint`, the ``refine`` command and the benchmark
+run after the network unless told otherwise."""
 
 
 def window_plan(num_frames: int, window: int, stride: int) -> list[np.ndarray]:
@@ -104,21 +104,23 @@ class MotionPredictor:
     @classmethod
     def from_checkpoint(cls, path: str | Path = SHIPPED_CHECKPOINT, device: str = "cpu", window: int | None = None,
                         window_stride: int | None = None,
-                        pose_correction: PoseCorrection | None = None) -> "MotionPredictor":
-        """The network of a checkpoint (default the shipped one), followed by ``pose_correction`` if given."""
+                        pose_correction: PoseCorrection | None = DEFAULT_POSE_CORRECTION) -> "MotionPredictor":
+        """The network of a checkpoint (default the shipped one) followed by ``pose_correction`` (None: the
+        network alone)."""
         model, _ = load_model(path, device)
         return cls(model, device, window=window, window_stride=window_stride, pose_correction=pose_correction)
 
     @torch.no_grad()
     def predict_normalized(self, frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
                            camera: Camera | None = None, track=None, pose_frames: np.ndarray | None = None,
-                           pose_camera: Camera | None = None) -> np.ndarray:
+                           pose_camera: Camera | None = None, pose_masks: np.ndarray | None = None) -> np.ndarray:
         """Shape: frames [T, H, W, 3] in [0, 1]; vertices [V, 3] in the normalised cube -> [T, V, 3].
 
         ``track(iterable, total, description)`` (optional) wraps the loop over windows for a progress bar.
         With :attr:`pose_correction`, each frame's rigid motion is then corrected against ``pose_frames``
         (the same video at any resolution, e.g. the input's own; default ``frames``) seen by ``pose_camera``
-        (default ``camera``; any resolution of those frames' aspect).
+        (default ``camera``; any resolution of those frames' aspect), with their foreground ``pose_masks``
+        [T, H, W] (default: their non-black pixels).
 
         A mesh whose file splits vertices at seams is welded first (:func:`render.io.mesh.weld`): the network
         sees the surface's smooth normals, as in training, and duplicates get one position."""
@@ -128,7 +130,7 @@ class MotionPredictor:
         if not welded.identity:
             pred = self.predict_normalized(frames, np.asarray(vertices)[welded.first], welded.faces,
                                            welded.reduce(np.asarray(colors, np.float32)), camera, track, pose_frames,
-                                           pose_camera)
+                                           pose_camera, pose_masks)
             return welded.expand(pred)
         c = self.model.config
         camera = camera or default_camera(c.image_size, c.image_size)
@@ -158,7 +160,8 @@ class MotionPredictor:
         self.pose_report = None
         if self.pose_correction is not None:
             out, self.pose_report = correct_poses(frames if pose_frames is None else pose_frames, vertices, faces,
-                                                  out, pose_camera or camera, self.pose_correction)
+                                                  out, pose_camera or camera, self.pose_correction,
+                                                  pose_masks)
         return out
 
     def predict(self, frames: np.ndarray, mesh: Mesh, camera: Camera | None = None) -> np.ndarray:

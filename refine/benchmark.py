@@ -17,6 +17,7 @@ repeated); later stages register theirs in ``METHODS``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -355,12 +356,12 @@ def cases(size: int, assets_dir: Path | None, quick: bool = False,
 def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.CHAMFER_SAMPLES,
         assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
         quiet: bool = False, only: list[str] | None = None, checkpoint: str | Path | None = None,
-        shaded: bool = False, pose_correction: bool = False) -> list[dict]:
+        shaded: bool = False, pose_correction: bool = True) -> list[dict]:
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
     refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
     each of their rows and in the summary; ``shaded``: the input views drawn by :func:`shade_input`;
-    ``pose_correction``: the network's frames corrected by :mod:`feedforward.pose` (default settings),
-    recorded in the summary."""
+    ``pose_correction``: the network's frames corrected by :mod:`feedforward.pose` (default settings, as the
+    product does; False: the network alone), recorded in the summary."""
     from feedforward.checkpoint import checkpoint_files
     from feedforward.predict import SHIPPED_CHECKPOINT
 
@@ -453,9 +454,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--shaded-input", action="store_true",
                         help="draw the input views with Lambertian shading and a warm light (ambient 0.3, gain 1, 0.85, "
                              "0.7) instead of unlit, as camera footage is: for judging colour terms")
-    parser.add_argument("--pose-correction", action="store_true",
+    parser.add_argument("--pose-correction", action=argparse.BooleanOptionalAction, default=True,
                         help="correct each frame's rigid motion after the network by matching frame-0 patches "
-                             "(feedforward/pose.py; default settings)")
+                             "(feedforward/pose.py; default settings; on by default, as in the refine command)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)

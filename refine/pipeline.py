@@ -50,9 +50,9 @@ class CommandConfig:
     decode_size: int = DEFAULT_SIZE
     """Frame size (pixels, square) for the default camera; with --camera, the camera's size is used."""
     checkpoint: str | None = None
-    """Network checkpoint (.safetensors; default: feedforward/checkpoints/motion_shaded.safetensors)."""
-    pose_correction: bool = False
-    """After the network, correct each frame's rigid motion by matching frame-0 patches of the input video (feedforward/pose.py; docs/network.md, "Pose correction, second version")."""
+    """Network checkpoint (.safetensors; default: feedforward/checkpoints/motion_rigid.safetensors)."""
+    pose_correction: str = "auto"
+    """After the network, correct each frame's rigid motion by matching frame-0 patches of the input video (feedforward/pose.py; docs/network.md, "Pose correction"): auto (on, except with --mode retarget), on, off."""
     align: str = "auto"
     """Similarity alignment of the mesh to frame 0: auto (when the frame-0 IoU is below --align-iou), on, off."""
     align_iou: float = 0.6
@@ -77,6 +77,8 @@ class CommandConfig:
     def __post_init__(self):
         if self.align not in ("auto", "on", "off"):
             raise InputError(f"--align must be auto, on or off, got {self.align!r}")
+        if self.pose_correction not in ("auto", "on", "off"):
+            raise InputError(f"--pose-correction must be auto, on or off, got {self.pose_correction!r}")
         if not (self.fps == 0 or (math.isfinite(self.fps) and 0 < self.fps <= 240)):
             raise InputError(f"--fps must be 0 or lie in (0, 240], got {self.fps}")
         if not 1 <= self.max_frames <= 100_000:
@@ -332,9 +334,10 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
     torch.set_flush_denormal(True)  # see render.console.run_cli: denormals slow the image losses ~10x
     config = config or CommandConfig()
     rcfg = refine_config or RefineConfig()
-    if config.pose_correction and rcfg.mode == "retarget":
+    if config.pose_correction == "on" and rcfg.mode == "retarget":
         raise InputError("--pose-correction matches the mesh's own points in the video; with --mode retarget the "
                          "mesh is another object")
+    correct = config.pose_correction == "on" or (config.pose_correction == "auto" and rcfg.mode != "retarget")
     console = console or make_console(config.quiet)
     out = Path(config.out)
     from feedforward.checkpoint import checkpoint_files
@@ -399,14 +402,15 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         from feedforward.predict import DEFAULT_POSE_CORRECTION, MotionPredictor
 
         predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT,
-                                                    pose_correction=DEFAULT_POSE_CORRECTION if config.pose_correction else None)
+                                                    pose_correction=DEFAULT_POSE_CORRECTION if correct else None)
         predictor.seed = rcfg.seed
         image = predictor.model.config.image_size
         _, frames0, _ = inputs.views[0]
         net_cam = views[0].camera.resized(image, image)
         net_frames = _resized_float(frames0, image, image)
         raw = predictor.predict_normalized(net_frames, aligned, mesh.faces, mesh.colors, net_cam, track=track,
-                                           pose_frames=views[0].frames, pose_camera=views[0].camera)
+                                           pose_frames=views[0].frames, pose_camera=views[0].camera,
+                                           pose_masks=views[0].masks)
         lap("predict")
 
         # refinement

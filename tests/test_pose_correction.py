@@ -162,6 +162,32 @@ def test_carrying_the_previous_correction_follows_a_turn_too_far_for_one_search(
     assert error(alone, 5) > 0.5 * angles[5]  # alone, the last frame is lost
 
 
+def test_a_correction_that_moves_the_mesh_off_the_silhouette_is_refused():
+    """The correction follows a drifting, turning ellipsoid. Given masks that keep the object where the network
+    left it (so that following the drift leaves the silhouette), the frames that would move too far off it keep
+    the network's frame; without masks the frames' non-black pixels are the foreground, and the same
+    corrections pass."""
+    from render.renderer import RenderConfig, Renderer
+
+    v, f, colors, gt, frames, cam = _turning_sphere([0, 4, 8, 12], drift=0.04)
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    own, report = correct_poses(frames, v, f, static, cam, PoseCorrection())
+    assert report["frames_corrected"] == 3 and report["frames_off_silhouette"] == 0
+    explicit, _ = correct_poses(frames, v, f, static, cam, PoseCorrection(),
+                                masks=(frames.max(-1) > 0.05).astype(np.float32))
+    np.testing.assert_array_equal(explicit, own)  # the default masks are the non-black pixels
+    rgb, _ = Renderer(f, colors.astype(np.float32), RenderConfig(spp=8)).render_numpy(static, cam, seed=1)
+    still = (rgb[:, 0].max(-1) > 0.05).astype(np.float32)  # the silhouette of the network's (static) frames
+    assert still.shape == frames.shape[:3]
+    out, report = correct_poses(frames, v, f, static, cam, PoseCorrection(), masks=still)
+    refused = [t for t in range(1, 4) if np.array_equal(out[t], static[t])]
+    assert report["frames_off_silhouette"] == len(refused) >= 2
+    assert report["frames_corrected"] == 3 - len(refused)
+    loose, report = correct_poses(frames, v, f, static, cam, PoseCorrection(silhouette_slack=1.0), masks=still)
+    np.testing.assert_array_equal(loose, own)  # slack 1: no check
+    assert report["frames_off_silhouette"] == 0
+
+
 def test_correction_leaves_a_still_or_plain_video_alone():
     v, f, _, gt, frames, cam = _turning_sphere([0, 0, 0])
     static = np.repeat(v[None], len(gt), 0).astype(np.float32)
@@ -208,7 +234,8 @@ def test_benchmark_records_the_correction(tmp_path):
                                                    ("size", True, "size"), ("loss", "l2", "loss must be one of"),
                                                    ("warp", "yes", "warp must be true or false"),
                                                    ("carry", 1, "carry must be true or false"),
-                                                   ("support_px", 0.0, "support_px")])
+                                                   ("support_px", 0.0, "support_px"),
+                                                   ("silhouette_slack", 1.5, "silhouette_slack")])
 def test_bad_settings_are_refused(field, value, message):
     with pytest.raises(InputError, match=message):
         PoseCorrection(**{field: value})
@@ -220,6 +247,9 @@ def test_frames_that_do_not_fit_the_positions_or_the_camera_are_refused():
         correct_poses(np.zeros((3, 16, 16, 3)), v, np.array([[0, 1, 2]]), np.zeros((2, 4, 3)), default_camera(16, 16))
     with pytest.raises(InputError, match="aspect"):
         correct_poses(np.zeros((2, 16, 32, 3)), v, np.array([[0, 1, 2]]), np.zeros((2, 4, 3)), default_camera(16, 16))
+    with pytest.raises(InputError, match="masks"):
+        correct_poses(np.zeros((2, 16, 16, 3)), v, np.array([[0, 1, 2]]), np.zeros((2, 4, 3)), default_camera(16, 16),
+                      masks=np.zeros((2, 8, 8)))
 
 
 def test_predictor_matches_on_a_wide_view_with_its_own_camera():

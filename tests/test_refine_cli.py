@@ -45,11 +45,20 @@ def _run(argv):
     return run_cli(main, argv)
 
 
-def test_refine_end_to_end_with_every_export(tiny, tmp_path):
+def test_refine_end_to_end_with_every_export(tiny, tmp_path, monkeypatch):
+    import feedforward.predict as P
+
+    seen = []  # the correction gets the input view's own masks, of its frames' size
+
+    def spy(frames, vertices, faces, positions, camera, config, masks=None):
+        seen.append((np.shape(frames), np.shape(masks), float(np.max(masks))))
+        return correct(frames, vertices, faces, positions, camera, config, masks)
+
+    correct = P.correct_poses
+    monkeypatch.setattr(P, "correct_poses", spy)
     out = tmp_path / "out"
     rc = _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
-               "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--export-obj", "--export-pc2",
-               "--pose-correction"])
+               "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--export-obj", "--export-pc2"])
     assert rc == 0
     for name in ("raw.npz", "refined.npz", "raw.glb", "refined.glb", "compare.mp4", "report.json", "report.md",
                  "loss.png", "raw.pc2", "refined.pc2", "obj/frame_0000.obj"):
@@ -59,7 +68,8 @@ def test_refine_end_to_end_with_every_export(tiny, tmp_path):
     assert report["frames"] == 4 and report["refine"]["iters"] == 2
     assert report["refine"]["regularized_frames_used"] == 0  # auto: a short clip
     assert len(report["refinement"]["history"]) == 2
-    assert report["command"]["pose_correction"] is True and report["pose_correction"]["frames"] == 3  # it ran
+    assert report["command"]["pose_correction"] == "auto" and report["pose_correction"]["frames"] == 3  # it ran
+    assert len(seen) == 1 and seen[0][1] == seen[0][0][:3] and seen[0][2] > 0.5
     assert set(report["metrics"]) == {"raw", "refined"}
     for name in ("raw", "refined"):
         seq = load_npz(out / f"{name}.npz")
@@ -132,7 +142,7 @@ def test_fast_mode_and_reproducibility(tiny, tmp_path):
     assert np.array_equal(a.vertices, b.vertices)  # seeded
     # the fast mode's frames are the shipped network's, which moves the mesh (not the static baseline)
     assert np.abs(a.vertices[1:] - a.vertices[:1]).max() > 1e-4
-    assert json.loads((tmp_path / "a" / "report.json").read_text())["checkpoint"].endswith("motion_shaded.safetensors")
+    assert json.loads((tmp_path / "a" / "report.json").read_text())["checkpoint"].endswith("motion_rigid.safetensors")
     result = compare([str(tmp_path / "a"), str(tmp_path / "b")])
     assert result["mean_distance"] == 0
     with pytest.raises(Exception):
@@ -203,10 +213,10 @@ def test_camera_file_and_multiview(tiny, tmp_path):
     assert len(json.loads((out2 / "report.json").read_text())["cameras"]) == 2
 
 
-def test_pose_correction_runs_only_when_asked_for(tiny, tmp_path):
-    """Off by default (docs/network.md, "Pose correction, second version": it bends the example's worm), also
-    with --mode retarget; --no-pose-correction says so explicitly."""
-    for extra, name in ([], "default"), (["--mode", "retarget"], "retarget"), (["--no-pose-correction"], "off"):
+def test_retarget_fast_mode_skips_the_pose_correction_by_default(tiny, tmp_path):
+    """--pose-correction auto matches the mesh's own points in the video: with another object (--mode
+    retarget) it does not run; --pose-correction off leaves the network's output alone."""
+    for extra, name in (["--mode", "retarget"], "retarget"), (["--pose-correction", "off"], "off"):
         out = tmp_path / name
         assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0",
                      "--decode-size", str(SIZE), "--quiet", "--no-compare-video", *extra]) == 0
@@ -223,7 +233,8 @@ BAD = [
     (["{video}", "--mesh", "{mesh}", "--w-arap", "nan"], "w_arap"),
     (["{video}", "--mesh", "{mesh}", "--align", "sideways"], "align"),
     (["{video}", "--mesh", "{mesh}", "--mode", "dance"], "mode"),
-    (["{video}", "--mesh", "{mesh}", "--mode", "retarget", "--pose-correction"], "another object"),
+    (["{video}", "--mesh", "{mesh}", "--mode", "retarget", "--pose-correction", "on"], "another object"),
+    (["{video}", "--mesh", "{mesh}", "--pose-correction", "sometimes"], "pose-correction must be auto, on or off"),
     (["{video}", "--mesh", "{mesh}", "--fps", "-1"], "fps"),
     (["{video}", "--mesh", "{mesh}", "--camera", "{corrupt}"], "camera"),
     (["{video}", "{video}", "--mesh", "{mesh}"], "camera"),

@@ -34,21 +34,24 @@ def _raw_and_static(case, checkpoint, pose_correction=None):
             predictor.model.config)
 
 
-@pytest.mark.parametrize("name", ["SHIPPED_CHECKPOINT", "SMALL_CHECKPOINT"])
+@pytest.mark.parametrize("name", ["SHIPPED_CHECKPOINT", "SHADED_CHECKPOINT", "SMALL_CHECKPOINT"])
 def test_shipped_checkpoint_beats_the_static_baseline_on_a_held_out_clip(held_out_case, name):
     import feedforward.predict as P
 
     raw, static, _ = _raw_and_static(held_out_case, getattr(P, name))
-    # measured: default (motion_shaded) 0.01089, motion_small 0.01098, static 0.01270 (docs/network.md)
+    # the networks alone, measured: default (motion_rigid) 0.0078, motion_shaded (the default from 2026-12-18 to
+    # 2026-12-20) 0.01089, motion_small 0.01098, static 0.01270
     assert raw < static, (raw, static)
 
 
-def test_rigid_checkpoint_with_the_pose_correction_beats_the_static_baseline_by_a_third_on_a_held_out_clip(held_out_case):
-    """The best raw pair on the benchmark (motion_rigid, then the pose correction's default settings), against
-    the static baseline on the held-out hexapod walk."""
+def test_default_feed_forward_stage_beats_the_static_baseline_by_a_third_on_a_held_out_clip(held_out_case):
+    """What the product runs by default (MotionPredictor.from_checkpoint(): the shipped network and the pose
+    correction), against the static baseline on the held-out hexapod walk."""
     import feedforward.predict as P
 
-    raw, static, _ = _raw_and_static(held_out_case, P.RIGID_CHECKPOINT, P.DEFAULT_POSE_CORRECTION)
+    assert P.SHIPPED_CHECKPOINT == P.RIGID_CHECKPOINT and P.DEFAULT_POSE_CORRECTION is not None  # since 2026-12-20
+    assert P.MotionPredictor.from_checkpoint().pose_correction is P.DEFAULT_POSE_CORRECTION
+    raw, static, _ = _raw_and_static(held_out_case, P.SHIPPED_CHECKPOINT, P.DEFAULT_POSE_CORRECTION)
     assert raw < 0.7 * static, (raw, static)  # measured: 0.00773 against 0.01270 (the network alone 0.00777)
 
 
@@ -73,14 +76,13 @@ def test_shaded_checkpoint_beats_the_static_baseline_and_the_unlit_trained_one_o
     Lambertian light: below the static baseline and below motion_small (the same recipe trained on unlit renders)."""
     from copy import deepcopy
 
-    from feedforward.predict import SHADED_CHECKPOINT, SHIPPED_CHECKPOINT, SMALL_CHECKPOINT
+    from feedforward.predict import SHADED_CHECKPOINT, SMALL_CHECKPOINT
     from refine.benchmark import shade_input
 
     case = deepcopy(held_out_case)
     shade_input(case)
     raw, static, _ = _raw_and_static(case, SHADED_CHECKPOINT)
     unlit_trained, _, _ = _raw_and_static(case, SMALL_CHECKPOINT)
-    assert SHIPPED_CHECKPOINT == SHADED_CHECKPOINT  # the default since 2026-12-18
     assert raw < static and raw < unlit_trained, (raw, static, unlit_trained)  # measured: 0.0112, 0.0127, 0.0114
 
 

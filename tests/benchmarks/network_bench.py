@@ -1,11 +1,11 @@
 """Feed-forward network speed and memory: frames per second and peak memory for the shipped checkpoint.
 
-    .venv/bin/python tests/benchmarks/network_bench.py [--checkpoint PATH] [--pose-correction]
+    .venv/bin/python tests/benchmarks/network_bench.py [--checkpoint PATH] [--no-pose-correction]
 
 Cases (each in its own process, so that peak RSS is its own): a 12-frame clip with a 5k-vertex mesh
 (FPS = frames / seconds, median of 5 after a warm-up), a 300-frame clip with 5k vertices, and a
-12-frame clip with a 100k-vertex mesh. ``--pose-correction`` adds the correction of feedforward/pose.py
-(default settings), matched on 256-pixel frames of noise: every point is textured
+12-frame clip with a 100k-vertex mesh, each timed as the product runs it: the network, then the correction of
+feedforward/pose.py (default settings; ``--no-pose-correction``: the network alone), matched on 256-pixel frames of noise: every point is textured
 and matched in every frame, and the matches fail, so each frame costs its correlations and one fit; and a
 fourth case where it succeeds: the first 12 frames of a rendered held-out clip (the hexapod's random motion
 of ``pose_errors.py --set dev``, 5.4k vertices, 256 pixels), timed as the network (and the correction) on it.
@@ -97,7 +97,7 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT))
-    parser.add_argument("--pose-correction", action="store_true")
+    parser.add_argument("--pose-correction", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
@@ -106,7 +106,7 @@ def main() -> None:
     print("| case | vertices | seconds | frames per second | peak RSS, MB |\n|---|---|---|---|---|")
     for name in [*CASES, RENDERED]:
         out = subprocess.run([sys.executable, __file__, "--one", name, "--checkpoint", args.checkpoint]
-                             + (["--pose-correction"] if args.pose_correction else []),
+                             + (["--pose-correction"] if args.pose_correction else ["--no-pose-correction"]),
                              capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
         r = json.loads(out)
         print(f"| {r['case']} | {r['vertices']:,} | {r['seconds']:.3f} | {r['fps']:.1f} | {r['peak_mb']:.0f} |", flush=True)
