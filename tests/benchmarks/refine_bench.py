@@ -1,10 +1,11 @@
 """Refinement speed and memory: 200 iterations on a 12-frame clip at 128 px with a 5,334-vertex mesh.
 
     .venv/bin/python tests/benchmarks/refine_bench.py [--iters 200] [--frames 12] [--size 128] \
-        [--overrides '{"w_pixel": 1.0}']
+        [--overrides '{"w_pixel": 1.0}'] [--checkpoint PATH] [--no-pose-correction]
 
 The clip is a held-out procedural creature (hexapod, seed 11, walking) rendered from the front; the raw
-frames come from the shipped network. Prints the seconds of set-up (graph, weights) and of the
+frames come from the shipped network and the pose correction (or ``--checkpoint``, with or without the
+correction). Prints the seconds of set-up (graph, weights) and of the
 iterations, seconds per iteration, and the peak resident memory of the process (ru_maxrss).
 """
 
@@ -24,6 +25,9 @@ def main() -> None:
     parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True,
                         help="RefineConfig.deterministic (default on, as in the command)")
     parser.add_argument("--overrides", default="{}", help="other RefineConfig fields as JSON")
+    parser.add_argument("--checkpoint", default=None, help="the network of the raw frames (default: the shipped one)")
+    parser.add_argument("--pose-correction", action=argparse.BooleanOptionalAction, default=True,
+                        help="the pose correction after the network (default on, as in the command)")
     args = parser.parse_args()
 
     import numpy as np
@@ -31,7 +35,7 @@ def main() -> None:
 
     from feedforward.data.clips import ClipConfig, render_clip
     from feedforward.data.procedural import AssetConfig, generate
-    from feedforward.predict import MotionPredictor
+    from feedforward.predict import DEFAULT_POSE_CORRECTION, SHIPPED_CHECKPOINT, MotionPredictor
     from refine.optimize import RefineConfig, Refiner, View
     from render.camera import default_camera
 
@@ -41,7 +45,9 @@ def main() -> None:
     seq = asset.sequence
     clip = render_clip(asset, ClipConfig(size=256, views=1))
     video, masks = clip.frames[:, 0] / 255.0, clip.masks[:, 0] / 255.0
-    raw = MotionPredictor.from_checkpoint().predict_normalized(video, seq.vertices[0], seq.faces, seq.colors)
+    predictor = MotionPredictor.from_checkpoint(args.checkpoint or SHIPPED_CHECKPOINT,
+                                                pose_correction=DEFAULT_POSE_CORRECTION if args.pose_correction else None)
+    raw = predictor.predict_normalized(video, seq.vertices[0], seq.faces, seq.colors)
     t0 = time.perf_counter()
     refiner = Refiner(seq.vertices[0], seq.faces, seq.colors, RefineConfig(iters=args.iters, size=args.size,
                                                                          deterministic=args.deterministic,
@@ -54,6 +60,7 @@ def main() -> None:
            "setup_s": round(setup, 2), "refine_s": round(result.seconds, 1), "total_s": round(total, 1),
            "s_per_iter": round(result.seconds / max(1, len(result.history)), 3), "peak_rss_gb": round(peak, 2),
            "stopped": result.stopped, "deterministic": args.deterministic, "overrides": json.loads(args.overrides),
+           "checkpoint": str(args.checkpoint or SHIPPED_CHECKPOINT.name), "pose_correction": args.pose_correction,
            "escalation": [{"input_iou": round(st["input_iou"], 3), "kept": st["kept"]} for st in result.stages]}
     print(json.dumps(row))
 
