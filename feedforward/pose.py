@@ -155,6 +155,12 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
 
 
+def _best_rotation(ref: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The rotation that best maps ``ref`` [N, 3] onto ``target`` [N, 3] about their centroids (Procrustes)."""
+    a, b = ref - ref.mean(0), target - target.mean(0)
+    return rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy()
+
+
 def _robust_cost(r: np.ndarray, scale: float, loss: str) -> float:
     """Sum of the robust loss of the distances ``r`` [N]."""
     if loss == "cauchy":
@@ -190,8 +196,7 @@ def warped_templates(image0: torch.Tensor, camera: Camera, points: np.ndarray, t
     uv0 = camera.project(torch.from_numpy(steps))[0].numpy()
     jac = np.broadcast_to(np.eye(2), (n, 2, 2))
     if moved is not None:
-        a, b = points - points.mean(0), moved - moved.mean(0)
-        rot = rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy()
+        rot = _best_rotation(points, moved)
         uvt = camera.project(torch.from_numpy((steps - points.mean(0)) @ rot.T + moved.mean(0)))[0].numpy()
         a0 = np.stack([uv0[1] - uv0[0], uv0[2] - uv0[0]], -1) / eps  # [N, 2, 2]: tangent -> frame-0 pixels
         at = np.stack([uvt[1] - uvt[0], uvt[2] - uvt[0]], -1) / eps  # tangent -> frame-t pixels
@@ -289,11 +294,12 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         video = F.interpolate(video, size=(h, w), mode="area")
     cam = camera.resized(w, h)
     half = c.patch // 2
-    # foreground at the matching size: any coverage, dilated by a pixel (a mesh that fits projects inside it)
-    fg = torch.from_numpy(masks)[:, None] if masks is not None else (video.amax(1, keepdim=True) > 0.05).float()
-    if tuple(fg.shape[-2:]) != (h, w):
-        fg = F.interpolate(fg, size=(h, w), mode="area")
-    foreground = F.max_pool2d((fg > 0.01).float(), 3, stride=1, padding=1)[:, 0].numpy() > 0.5  # [T, h, w]
+    check = c.silhouette_slack < 1
+    if check:  # foreground at the matching size: any coverage, dilated by a pixel (a mesh that fits projects inside it)
+        fg = torch.from_numpy(masks)[:, None] if masks is not None else (video.amax(1, keepdim=True) > 0.05).float()
+        if tuple(fg.shape[-2:]) != (h, w):
+            fg = F.interpolate(fg, size=(h, w), mode="area")
+        foreground = F.max_pool2d((fg > 0.01).float(), 3, stride=1, padding=1)[:, 0].numpy() > 0.5  # [T, h, w]
 
     # points that frame 0 shows (facing the camera, in front in a z-buffer of 2-pixel cells) and textured
     v = np.asarray(vertices, np.float64)
@@ -316,7 +322,6 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     if len(chosen) > c.points:
         chosen = np.sort(np.random.default_rng(c.seed).choice(chosen, c.points, replace=False))
     points = v[chosen]
-    rest_centred = points - points.mean(0)
     rest_normals = normals[chosen]
     tangents = tangent_frames(rest_normals)
     fixed = None if c.warp else warped_templates(video[0], cam, points, tangents, None, c.patch)
@@ -326,8 +331,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         """The points as ``frame`` [V, 3] places them, their projections, their matches (the centre of the
         best pixel near the projection) and which matches count."""
         q = frame[chosen]
-        rot = rotation_from_covariance(torch.from_numpy(rest_centred.T @ (q - q.mean(0))), 1e-12).numpy()
-        still = ((rest_normals @ rot.T) * (pos - q)).sum(1) > 0  # still facing the camera
+        still = ((rest_normals @ _best_rotation(points, q).T) * (pos - q)).sum(1) > 0  # still facing the camera
         proj = cam.project(torch.from_numpy(q))[0].numpy()
         px, ncc = _best_in_window(ncc_map, box, np.floor(proj).astype(np.int64), c.radius)
         return q, proj, px + 0.5, still & (ncc > c.min_ncc)
@@ -387,23 +391,20 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             carried = fit_rounds(starts[1], ncc_map, box)
             if unsupported(carried[0], ncc_map, box) < (1 - c.min_gain) * unsupported(own[0], ncc_map, box):
                 candidates.insert(0, carried)
-        if candidates and c.silhouette_slack < 1:
+        if candidates and check:
             # a rigid correction that moves the mesh off the object's silhouette fitted the matches of a bend or
             # of a repeated texture, not the frame's pose
             limit = off_silhouette(net, t) + c.silhouette_slack
             fitting = [cand for cand in candidates if off_silhouette(cand[0], t) <= limit]
             report["frames_off_silhouette"] += not fitting
             candidates = fitting
-        corrected = bool(candidates)
-        if corrected:
-            frame, kept = candidates[0]
-            report["frames_carried"] += frame is not own[0]
         previous = None
-        if corrected:
+        if candidates:
+            frame, kept = candidates[0]
             out[t] = frame
             report["frames_corrected"] += 1
+            report["frames_carried"] += frame is not own[0]
             matches_total, fits = matches_total + sum(kept), fits + len(kept)
-            a, b = net - net.mean(0), frame - frame.mean(0)
-            previous = (rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy(), frame.mean(0) - net.mean(0))
+            previous = (_best_rotation(net, frame), frame.mean(0) - net.mean(0))
     report["matches_mean"] = matches_total / max(fits, 1)
     return out, report

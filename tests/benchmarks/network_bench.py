@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -25,16 +26,26 @@ CASES = {"12 frames, 5k vertices": (12, 5000), "300 frames, 5k vertices": (300, 
 RENDERED = "12 frames of a rendered held-out clip"
 
 
+def _median_seconds(run, repeats: int) -> float:
+    """Median wall time of ``repeats`` calls of ``run()``."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def one(name: str, checkpoint: str, pose_correction: bool = False) -> dict:
     import numpy as np
     import torch
     import trimesh
 
-    from feedforward.pose import PoseCorrection
-    from feedforward.predict import MotionPredictor
+    from feedforward.predict import DEFAULT_POSE_CORRECTION, MotionPredictor
 
     torch.set_num_threads(2)
-    predictor = MotionPredictor.from_checkpoint(checkpoint, pose_correction=PoseCorrection() if pose_correction else None)
+    predictor = MotionPredictor.from_checkpoint(checkpoint,
+                                                pose_correction=DEFAULT_POSE_CORRECTION if pose_correction else None)
     if name == RENDERED:
         return _rendered(predictor)
     frames, vertices = CASES[name]
@@ -50,12 +61,8 @@ def one(name: str, checkpoint: str, pose_correction: bool = False) -> dict:
     full = np.random.default_rng(1).random((frames, 256, 256, 3)).astype(np.float32) if pose_correction else None
     colors = np.full_like(v, 0.7)
     predictor.predict_normalized(video[:2], v, f, colors, pose_frames=None if full is None else full[:2])
-    times = []
-    for _ in range(5 if frames <= 12 else 1):
-        t0 = time.perf_counter()
-        predictor.predict_normalized(video, v, f, colors, pose_frames=full)
-        times.append(time.perf_counter() - t0)
-    seconds = float(np.median(times))
+    seconds = _median_seconds(lambda: predictor.predict_normalized(video, v, f, colors, pose_frames=full),
+                              5 if frames <= 12 else 1)
     return {"case": name, "vertices": int(len(v)), "frames": frames, "seconds": seconds, "fps": frames / seconds,
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -81,12 +88,7 @@ def _rendered(predictor) -> dict:
     gt = case.gt
     args = (small, gt.vertices[0], gt.faces, gt.colors)
     predictor.predict_normalized(small[:2], *args[1:], pose_frames=full[:2])
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        predictor.predict_normalized(*args, pose_frames=full)
-        times.append(time.perf_counter() - t0)
-    seconds = float(np.median(times))
+    seconds = _median_seconds(lambda: predictor.predict_normalized(*args, pose_frames=full), 5)
     return {"case": RENDERED, "vertices": int(gt.vertices.shape[1]), "frames": 12, "seconds": seconds,
             "fps": 12 / seconds, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "report": predictor.pose_report}
