@@ -172,9 +172,14 @@ def refine_method(overrides: dict | None = None) -> Callable[[BenchmarkCase], np
 _KEY4_X4 = {"keyframe_every": 4, "lr": 0.01, "lr_rotation": 0.05}
 """Keyframed corrections with the old learning rates (docs/refinement.md, "More optimisation power")."""
 
+def _measured(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
+    """A variant measured before the colour render lost its edge derivative by default (2026-12-20): with it."""
+    return refine_method({"color_boundary": True, **overrides})
+
+
 def _plain(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
     """A variant measured before crease 20 became the default (2026-12-15): the plain geodesic graph."""
-    return refine_method({"crease": 0.0, **overrides})
+    return _measured({"crease": 0.0, **overrides})
 
 
 def _variant(overrides: dict) -> Callable[[BenchmarkCase], np.ndarray]:
@@ -205,10 +210,11 @@ METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "refined_centroid_depth100": _plain({"w_centroid_depth": 100.0}),
     "refined_pixel1": _plain({"w_pixel": 1.0}),
     "refined_pixel1_first": _plain({"w_pixel": 1.0, "escalate_w_pixel": 0.0}),
-    "refined_crease20": refine_method({"crease": 20.0}),
-    "refined_pixel1_first_crease20": refine_method({"w_pixel": 1.0, "escalate_w_pixel": 0.0, "crease": 20.0}),
+    "refined_color_boundary": _measured({}),
+    "refined_crease20": _measured({"crease": 20.0}),
+    "refined_pixel1_first_crease20": _measured({"w_pixel": 1.0, "escalate_w_pixel": 0.0, "crease": 20.0}),
     "refined_chroma1_first": _plain({"w_pixel": 1.0, "pixel_kind": "chroma", "escalate_w_pixel": 0.0}),
-    "refined_crease10_both": refine_method({"crease": 10.0, "escalate_crease": -1.0}),
+    "refined_crease10_both": _measured({"crease": 10.0, "escalate_crease": -1.0}),
     "refined_euclidean": _variant({"geodesic": False}),
     "refined_raw_anchor": _variant({"anchor": "raw"}),
     "refined_lr_x2": _variant({"lr": 0.005, "lr_rotation": 0.025}),

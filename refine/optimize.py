@@ -80,6 +80,12 @@ class RefineConfig:
     """Frames rendered per step (a mini-batch)."""
     spp: int = 2
     """Forward samples per pixel of the refinement renders."""
+    color_boundary: bool = False
+    """The colour render's boundary (edge) derivative (render.renderer.RenderConfig.color_boundary). Off, the
+    default since 2026-12-20: the image terms on colour take only the interior derivative, the outline's
+    gradient comes from the silhouette term alone, and a step costs about a third less; on the benchmark's
+    15 cases the refined mean CD was 0.0813 against 0.0810 with it (docs/refinement.md, "The colour render
+    without its edge derivative")."""
     nodes: int = 32
     """Deformation-graph nodes (fewer: larger, more rigid parts; chosen by measurement, docs/refinement.md)."""
     node_neighbors: int = 4
@@ -418,6 +424,7 @@ class Refiner:
 
             self._renderer = Renderer(self.faces, self.colors, RenderConfig(spp=self.config.spp, seed=self.config.seed,
                                                                             variant=self.config.variant,
+                                                                            color_boundary=self.config.color_boundary,
                                                                             threads=1 if self.config.deterministic
                                                                             else None))
         return self._renderer

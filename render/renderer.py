@@ -47,12 +47,22 @@ class RenderConfig:
     """Indirect-visibility samples; 0 loses nothing in these purely emissive scenes."""
     silhouette_sppc: int = 0
     """Interior samples of the silhouette backward; its interior derivative is zero (constant white)."""
+    color_boundary: bool = True
+    """The colour image's boundary (projective) derivative, ``sppp`` samples. Off: the colour backward takes
+    only the interior derivative (``sppc``) and costs about a third as much; the silhouette's boundary
+    derivative is untouched. What is lost is the colour gradient at edges: the outline (which the
+    silhouette also sees) and the occlusion edges inside it (a leg in front of the body)."""
     variant: str | None = None
     """Mitsuba variant: llvm_ad_rgb, cuda_ad_rgb or auto (None: MESH4D_VARIANT, else auto)."""
     threads: int | None = None
-    """Dr.Jit worker threads on the CPU (None: one per core). With 1, a render's gradient is bitwise the
-    same on every run: with several, the threads' scatter-adds into the vertex gradient sum in a varying
-    order (``tests/benchmarks/render_determinism.py``)."""
+    """Dr.Jit worker threads of the gradient replays on the CPU (None: one per core). With 1, a render's
+    gradient is bitwise the same on every run: with several, the threads' scatter-adds into the vertex
+    gradient sum in a varying order (``tests/benchmarks/render_determinism.py``)."""
+    forward_threads: int | None = None
+    """Dr.Jit worker threads of forward renders and geometry updates (BVH rebuilds) on the CPU (None: one
+    per core). Their results do not depend on the count: a pixel's samples are summed by one thread, in
+    one order, and the rebuilt BVH gives the same hits (measured bitwise, images and the gradients that
+    follow; tested). A geometry update on one thread took 31 ms against 15 ms on two (5.3k vertices)."""
     seed: int = 0
     """Base seed; every render call advances it, so runs are reproducible and frames decorrelated."""
 
@@ -63,8 +73,9 @@ class RenderConfig:
         for name in ("sppc", "sppi", "silhouette_sppc"):
             if int(getattr(self, name)) < 0:
                 raise InputError(f"render {name} must be >= 0, got {getattr(self, name)}")
-        if self.threads is not None and int(self.threads) < 1:
-            raise InputError(f"render threads must be >= 1 (or None: one per core), got {self.threads}")
+        for name in ("threads", "forward_threads"):
+            if getattr(self, name) is not None and int(getattr(self, name)) < 1:
+                raise InputError(f"render {name} must be >= 1 (or None: one per core), got {getattr(self, name)}")
 
 
 @dataclass
@@ -111,7 +122,8 @@ class Renderer:
         mi = self.mi
         self._forward_integrator = mi.load_dict({"type": "direct"})
         self._rgb_integrator = mi.load_dict({"type": "direct_projective", "sppc": int(self.config.sppc),
-                                             "sppp": int(self.config.sppp), "sppi": int(self.config.sppi)})
+                                             "sppp": int(self.config.sppp) if self.config.color_boundary else 0,
+                                             "sppi": int(self.config.sppi)})
         self._silhouette_integrator = mi.load_dict({"type": "direct_projective",
                                                     "sppc": int(self.config.silhouette_sppc),
                                                     "sppp": int(self.config.sppp), "sppi": int(self.config.sppi)})
@@ -209,7 +221,7 @@ class Renderer:
                 raise InputError(f"colors must have the vertices' shape {tuple(vertices.shape)}, got {colors.shape}")
             if not (np.isfinite(colors).all() and (colors >= 0).all()):
                 raise InputError("colors must be finite and non-negative")
-        backend.set_threads(self.config.threads)
+        backend.set_threads(self.config.forward_threads)
         state = self._ensure(cameras)
         w, h = state.size
         out = np.empty((len(vertices), len(cameras), h, w, 4), np.float32)
@@ -247,7 +259,6 @@ class Renderer:
 
     def _backward(self, vertices: np.ndarray, cameras: Sequence[Camera], grad_rgb: np.ndarray | None,
                   grad_alpha: np.ndarray | None) -> np.ndarray:
-        backend.set_threads(self.config.threads)
         state = self._ensure(cameras)
         w, h = state.size
         grad = np.zeros_like(vertices, dtype=np.float32)
@@ -262,8 +273,11 @@ class Renderer:
             active = [(white, integ, g) for white, integ, g in passes if np.any(g[t])]
             if not active:
                 continue
-            # one geometry update (BVH rebuild) per frame, shared by the colour and silhouette passes
+            # one geometry update (BVH rebuild) per frame, shared by the colour and silhouette passes;
+            # the update on the forward threads, the replays on the gradient's
+            backend.set_threads(self.config.forward_threads)
             x = self._set_positions(state, vertices[t], grad=True)
+            backend.set_threads(self.config.threads)
             for white, integrator, g in active:
                 self._set_colors(state, white=white)
                 for c, camera in enumerate(cameras):

@@ -182,7 +182,8 @@ def test_keyframed_graph_interpolates_and_gradchecks():
 
 
 @pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}, {"w_chamfer": 1.0, "w_depth": 1.0},
-                                     {"w_centroid_depth": 10.0}, {"w_pixel": 1.0, "pixel_kind": "chroma"}])
+                                     {"w_centroid_depth": 10.0}, {"w_pixel": 1.0, "pixel_kind": "chroma"},
+                                     {"w_pixel": 1.0, "color_boundary": True}])
 def test_refine_recovers_translated_frames(options, monkeypatch):
     """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
     (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms)."""
@@ -209,6 +210,17 @@ def test_refine_recovers_translated_frames(options, monkeypatch):
     assert len(result.history) == 40 and all(np.isfinite(h["total"]) for h in result.history)
     terms = {"chamfer", "depth"} if "w_chamfer" in options else {"pixel"} if "w_pixel" in options else set()
     assert terms <= result.history[0].keys()  # the optional terms are really evaluated
+
+
+def test_the_refiners_renderer_takes_the_colour_edge_setting_and_one_thread_only_for_gradients():
+    """RefineConfig.color_boundary reaches the renderer (off by default); deterministic runs put only the
+    gradient replays on one thread, the forward renders on every core."""
+    v, f, c = _sphere(1)
+    assert RefineConfig().color_boundary is False
+    for flag, deterministic in ((False, True), (True, False)):
+        config = Refiner(v, f, c, RefineConfig(color_boundary=flag, deterministic=deterministic)).renderer.config
+        assert config.color_boundary is flag and config.forward_threads is None
+        assert config.threads == (1 if deterministic else None)
 
 
 def test_a_second_view_with_its_own_camera_recovers_motion_along_the_first_views_rays():

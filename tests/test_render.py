@@ -290,6 +290,52 @@ def test_every_vertex_gradient_of_a_tiny_mesh_matches_finite_differences_at_128p
     assert np.abs(ad - fd).mean() <= 0.015 * scale, (ad, fd)
 
 
+def test_forward_renders_and_geometry_updates_give_the_same_bits_on_one_thread_and_on_every_core():
+    """forward_threads changes nothing but the speed: images (spp 2 and 4) and the one-thread gradients that
+    follow geometry updates (a BVH rebuild per frame) are bitwise the same with forward_threads 1 and None."""
+    v, f, c = sphere(3, 0.3)
+    rng = np.random.default_rng(3)
+    frames = (v[None] + rng.normal(0, 0.02, (3, 1, 3)) + rng.normal(0, 0.003, (3,) + v.shape)).astype(np.float32)
+    camera = default_camera(64, 64)
+
+    def run(forward_threads):
+        renderer = Renderer(f, c, RenderConfig(threads=1, forward_threads=forward_threads))
+        images = [renderer.render_numpy(frames, camera, spp=spp, seed=5) for spp in (2, 4)]
+        x = torch.as_tensor(frames).requires_grad_(True)
+        out = renderer.render(x, [camera])
+        ((out.alpha ** 2).mean() + (out.rgb * torch.linspace(0, 1, 64)[:, None]).mean()).backward()
+        return [a for pair in images for a in pair] + [out.rgb.detach().numpy(), x.grad.numpy()]
+
+    one, every = run(1), run(None)
+    assert np.abs(one[-1]).max() > 0
+    for a, b in zip(one, every):
+        assert np.array_equal(a, b)
+    with pytest.raises(InputError, match="forward_threads"):
+        RenderConfig(forward_threads=0)
+
+
+def test_without_the_colour_boundary_term_a_flat_colour_gives_no_gradient_and_the_silhouette_is_unchanged():
+    """color_boundary=False: the colour backward keeps only the interior derivative. A uniformly coloured
+    sphere's colour image changes only at its outline, so its colour gradient vanishes (it is clearly
+    nonzero with the boundary term); the silhouette gradient is bitwise the one with the term."""
+    v, f, _ = sphere(3, 0.3)
+    flat = np.full((len(v), 3), 0.6, np.float32)
+    camera = default_camera(64, 64)
+    weights = smooth_weights(64, 64, 3)
+
+    def gradient(color_boundary, term):
+        x = torch.as_tensor(v[None] + 0.01).requires_grad_(True)
+        out = Renderer(f, flat, RenderConfig(threads=1, color_boundary=color_boundary)).render(x, [camera])
+        loss = (out.rgb[0, 0] * weights).mean() if term == "rgb" else (out.alpha[0, 0] * weights[..., 0]).mean()
+        loss.backward()
+        return x.grad.numpy().copy()
+
+    with_edges, interior = gradient(True, "rgb"), gradient(False, "rgb")
+    assert np.abs(with_edges).max() > 1e-4
+    assert np.abs(interior).max() <= 1e-3 * np.abs(with_edges).max()
+    assert np.array_equal(gradient(True, "alpha"), gradient(False, "alpha"))
+
+
 def test_one_render_thread_gives_bitwise_reproducible_gradients_and_the_count_is_restored_after():
     """threads=1 makes the backward's scatter-adds run in one order: the same seeds give the same gradient
     on every call, even after a render on all threads in between; a threads=None render restores the
@@ -313,7 +359,10 @@ def test_one_render_thread_gives_bitwise_reproducible_gradients_and_the_count_is
     everywhere = gradient(None)
     assert dr.thread_count() == default
     one.render_numpy(v, camera)
-    assert dr.thread_count() == 1  # set again by the render, after another renderer restored the default
+    assert dr.thread_count() == default  # forward renders run on every core (forward_threads=None)
+    x = torch.as_tensor(v[None]).requires_grad_(True)
+    one.render(x, [camera]).alpha.mean().backward()
+    assert dr.thread_count() == 1  # set again by the gradient replay, after another renderer restored the default
     backend.set_threads(None)
     assert np.allclose(everywhere, first, rtol=1e-4, atol=1e-6 * np.abs(first).max())  # the same gradient
     for _ in range(3):
