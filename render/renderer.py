@@ -179,6 +179,7 @@ class Renderer:
         if grad:
             self.dr.enable_grad(value)
         state.params[_POSITIONS] = value
+        backend.set_threads(self.config.forward_threads)  # the BVH rebuild: the same result on any count
         state.params.update()
         state.positions, state.grad_handle = positions.copy(), (value if grad else None)
         return value
@@ -273,9 +274,8 @@ class Renderer:
             active = [(white, integ, g) for white, integ, g in passes if np.any(g[t])]
             if not active:
                 continue
-            # one geometry update (BVH rebuild) per frame, shared by the colour and silhouette passes;
-            # the update on the forward threads, the replays on the gradient's
-            backend.set_threads(self.config.forward_threads)
+            # one geometry update (BVH rebuild) per frame, shared by the colour and silhouette passes; the
+            # update runs on the forward threads, the replays on the gradient's
             x = self._set_positions(state, vertices[t], grad=True)
             backend.set_threads(self.config.threads)
             for white, integrator, g in active:
