@@ -16,6 +16,7 @@ dimensionless and a value of 0.01 means edges are off by about 10% of their leng
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,13 +93,35 @@ def procrustes_rotations(reference: torch.Tensor, deformed: torch.Tensor, graph:
     return rotation_from_covariance(cov, 1e-12)
 
 
+PARALLEL_SVD_MIN = 4096
+"""Batches of at least this many 3x3 matrices are split over torch's CPU threads (:func:`_svd_uv`)."""
+_svd_pool: tuple[int, ThreadPoolExecutor] | None = None  # (threads, pool)
+
+
+def _svd_uv(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """U and V^T of the SVD of every matrix of ``m`` [..., 3, 3]. torch decomposes a batch on the CPU one
+    matrix after another on one thread; a large batch that needs no gradient is split into as many parts as
+    torch has threads, decomposed side by side (each matrix on its own, so the result is bitwise the same)."""
+    global _svd_pool
+    threads = torch.get_num_threads()
+    flat = m.reshape(-1, 3, 3)
+    if (m.device.type != "cpu" or threads < 2 or len(flat) < PARALLEL_SVD_MIN
+            or (m.requires_grad and torch.is_grad_enabled())):
+        u, _, vh = torch.linalg.svd(m)
+        return u, vh
+    if _svd_pool is None or _svd_pool[0] != threads:
+        _svd_pool = (threads, ThreadPoolExecutor(threads, thread_name_prefix="svd"))
+    parts = list(_svd_pool[1].map(lambda part: torch.linalg.svd(part.detach())[::2], flat.chunk(threads)))
+    return (torch.cat([p[0] for p in parts]).view(m.shape), torch.cat([p[1] for p in parts]).view(m.shape))
+
+
 def rotation_from_covariance(cov: torch.Tensor, eps: float) -> torch.Tensor:
     """The Procrustes rotation of a covariance S = sum w a b^T (R a ~ b): S + eps I = U S V^T, R = V D U^T,
     D = diag(1, 1, det(V U^T)) (a rotation, never a reflection). Shape: [..., 3, 3] -> [..., 3, 3].
 
     The tiny isotropic ``eps`` gives a degenerate covariance the identity, not an arbitrary rotation."""
     cov = cov + eps * torch.eye(3, dtype=cov.dtype, device=cov.device)
-    u, _, vh = torch.linalg.svd(cov)
+    u, vh = _svd_uv(cov)
     v = vh.transpose(-1, -2)
     det = torch.det(v @ u.transpose(-1, -2))
     d = torch.ones_like(u[..., 0])

@@ -491,3 +491,28 @@ def test_projected_silhouette_chamfer_pulls_both_ways_and_gradchecks():
                                         torch.as_tensor(mask_distance(empty)), 10_000)
     assert both.item() == pytest.approx(projected_silhouette_chamfer(inside, m, d, 10_000).item())
     assert projected_silhouette_chamfer(inside, torch.zeros(1, 20, 20), d, 10_000).item() == 0
+
+
+def test_large_batches_of_rotations_are_split_over_threads_bitwise():
+    """A batch of at least PARALLEL_SVD_MIN covariances is decomposed in parts on torch's threads: the
+    rotations are bitwise those of one torch.linalg.svd call; with a gradient wanted, the plain call runs
+    and the gradient flows."""
+    from regularizers import arap
+    from regularizers.arap import rotation_from_covariance
+
+    cov = torch.randn(2, arap.PARALLEL_SVD_MIN + 7, 3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        u, vh = arap._svd_uv(cov)
+        ref_u, _, ref_vh = torch.linalg.svd(cov)
+        assert u.shape == cov.shape and torch.equal(u, ref_u) and torch.equal(vh, ref_vh)
+        fast = rotation_from_covariance(cov, 1e-12)
+        torch.set_num_threads(1)
+        assert torch.equal(fast, rotation_from_covariance(cov, 1e-12))
+        torch.set_num_threads(2)
+        wanted = cov[0].clone().requires_grad_(True)  # a large batch: the guard, not its size, picks the plain call
+        rotation_from_covariance(wanted, 1e-12).sum().backward()
+        assert wanted.grad is not None and torch.isfinite(wanted.grad).all()
+    finally:
+        torch.set_num_threads(threads)

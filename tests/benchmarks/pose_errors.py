@@ -9,12 +9,13 @@ across it.
 with the seed plus 100 and the yaw plus 45 degrees (not benchmark cases; for looking at a run without
 choosing on the benchmark). ``--no-depth`` zeroes the depth of the pose head's translation at inference;
 ``--pose-correction`` corrects the network's frames by feedforward/pose.py (default settings), on the
-full-size input view.
+full-size input view, with ``--pose-settings '{"field": value}'`` changing its settings.
 
     .venv/bin/python tests/benchmarks/pose_errors.py --checkpoint feedforward/checkpoints/motion_rigid.safetensors
 """
 
 import argparse
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -66,8 +67,9 @@ def main() -> None:
     p.add_argument("--assets", default=str(B.DEFAULT_ASSETS_DIR))
     p.add_argument("--no-depth", action="store_true")
     p.add_argument("--pose-correction", action="store_true")
+    p.add_argument("--pose-settings", default="{}", help="JSON object of PoseCorrection fields, with --pose-correction")
     args = p.parse_args()
-    correction = PoseCorrection() if args.pose_correction else None
+    correction = PoseCorrection(**json.loads(args.pose_settings)) if args.pose_correction else None
     predictor = MotionPredictor.from_checkpoint(args.checkpoint, pose_correction=correction)
     if args.no_depth:  # the same weights with the pose head's depth held at 0 (NetworkConfig.pose_depth)
         model = MotionNetwork(replace(predictor.model.config, pose_depth=False))
