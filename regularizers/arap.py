@@ -16,6 +16,7 @@ dimensionless and a value of 0.01 means edges are off by about 10% of their leng
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -95,7 +96,7 @@ def procrustes_rotations(reference: torch.Tensor, deformed: torch.Tensor, graph:
 
 PARALLEL_SVD_MIN = 4096
 """Batches of at least this many 3x3 matrices are split over torch's CPU threads (:func:`_svd_uv`)."""
-_svd_pool: tuple[int, ThreadPoolExecutor] | None = None  # (threads, pool)
+_svd_pool: tuple[int, int, ThreadPoolExecutor] | None = None  # (process id, threads, pool)
 
 
 def _svd_uv(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,9 +110,9 @@ def _svd_uv(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             or (m.requires_grad and torch.is_grad_enabled())):
         u, _, vh = torch.linalg.svd(m)
         return u, vh
-    if _svd_pool is None or _svd_pool[0] != threads:
-        _svd_pool = (threads, ThreadPoolExecutor(threads, thread_name_prefix="svd"))
-    parts = list(_svd_pool[1].map(lambda part: torch.linalg.svd(part.detach())[::2], flat.chunk(threads)))
+    if _svd_pool is None or _svd_pool[:2] != (os.getpid(), threads):  # a forked child has none of its threads
+        _svd_pool = (os.getpid(), threads, ThreadPoolExecutor(threads, thread_name_prefix="svd"))
+    parts = list(_svd_pool[2].map(lambda part: torch.linalg.svd(part.detach())[::2], flat.chunk(threads)))
     return (torch.cat([p[0] for p in parts]).view(m.shape), torch.cat([p[1] for p in parts]).view(m.shape))
 
 

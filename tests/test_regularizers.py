@@ -493,7 +493,7 @@ def test_projected_silhouette_chamfer_pulls_both_ways_and_gradchecks():
     assert projected_silhouette_chamfer(inside, torch.zeros(1, 20, 20), d, 10_000).item() == 0
 
 
-def test_large_batches_of_rotations_are_split_over_threads_bitwise():
+def test_large_batches_of_rotations_are_split_over_threads_bitwise(monkeypatch):
     """A batch of at least PARALLEL_SVD_MIN covariances is decomposed in parts on torch's threads: the
     rotations are bitwise those of one torch.linalg.svd call; with a gradient wanted, the plain call runs
     and the gradient flows."""
@@ -514,5 +514,11 @@ def test_large_batches_of_rotations_are_split_over_threads_bitwise():
         wanted = cov[0].clone().requires_grad_(True)  # a large batch: the guard, not its size, picks the plain call
         rotation_from_covariance(wanted, 1e-12).sum().backward()
         assert wanted.grad is not None and torch.isfinite(wanted.grad).all()
+        # a process forked after the pool was made (another process id) makes a pool of its own: the parent's
+        # threads are not in the child
+        first = arap._svd_pool
+        monkeypatch.setattr(arap.os, "getpid", lambda: first[0] + 1)
+        assert torch.equal(rotation_from_covariance(cov, 1e-12), fast)
+        assert arap._svd_pool[0] == first[0] + 1 and arap._svd_pool[2] is not first[2]
     finally:
         torch.set_num_threads(threads)
