@@ -111,6 +111,8 @@ def _svd_uv(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         u, _, vh = torch.linalg.svd(m)
         return u, vh
     if _svd_pool is None or _svd_pool[:2] != (os.getpid(), threads):  # a forked child has none of its threads
+        if _svd_pool is not None:
+            _svd_pool[2].shutdown(wait=False)
         _svd_pool = (os.getpid(), threads, ThreadPoolExecutor(threads, thread_name_prefix="svd"))
     parts = list(_svd_pool[2].map(lambda part: torch.linalg.svd(part.detach())[::2], flat.chunk(threads)))
     return (torch.cat([p[0] for p in parts]).view(m.shape), torch.cat([p[1] for p in parts]).view(m.shape))
