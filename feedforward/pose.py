@@ -16,7 +16,12 @@ start is kept where clearly more points support its result. A correction that mo
 silhouette (more of its vertices projecting onto the background than the network's frame, by a margin) is
 refused: it fitted the matches of a bend, not the frame's pose.
 
-It is an estimator of five numbers per frame, not an optimisation of the mesh (docs/network.md, "Pose
+With ``depth`` (off by default), each corrected frame is also moved along the camera's line of sight to fit the
+scale of its matches, and those shifts are smoothed over time. That fits the benchmark's procedural clips and
+not the real assets: the scale of the matches is as much the mesh's size as its depth (docs/network.md, "Depth
+from the scale of the matches").
+
+It is an estimator of five numbers per frame (six with ``depth``), not an optimisation of the mesh (docs/network.md, "Pose
 correction", for its cost on this CPU). Its settings were chosen on clips of the held-out families that are
 not benchmark cases (``tests/benchmarks/pose_errors.py --set dev``).
 """
@@ -74,6 +79,23 @@ class PoseCorrection:
     """Also start each frame from the previous frame's correction, kept where clearly more points support it."""
     support_px: float = 3.0
     """Distance from its match beyond which a point does not support a pose, in pixels at ``size``."""
+    depth: bool = False
+    """Also fit each corrected frame's shift along the camera's line of sight to its centroid to the scale of its
+    matches, then smooth those shifts over time (a running median, then a Gaussian; frames without a fit count as
+    no shift): one view sees depth only through a small change of scale, too noisy to trust frame by frame. Off by
+    default: the scale of the matches is the mesh's size as much as its depth, and where the network gets the size
+    wrong (it shrinks the real assets by 2-7%), the fit moves the mesh in depth to make up for it (docs/network.md,
+    "Depth from the scale of the matches")."""
+    depth_median: int = 5
+    """Frames (odd) of the running median over the frames with a depth fit."""
+    depth_sigma: float = 4.0
+    """Standard deviation in frames of the Gaussian that smooths the depth shifts over all frames (0: none)."""
+    depth_max: float = 0.05
+    """A frame's depth fit is dropped when it moves the mesh by more than this fraction of its distance from the
+    camera (5%: 0.11 at the default camera's distance of 2.2)."""
+    depth_anchor: int = 3
+    """The median of the depth fits of frames 1 to this one is taken for the network's own error of size, not
+    motion (the object hardly moves in depth in its first frames), and taken off every fit (0: none)."""
     silhouette_slack: float = 0.1
     """A correction is kept only where the share of the mesh's vertices that project onto the background (off
     the frame's foreground mask, dilated by one pixel at ``size``) rises by at most this much over the network's
@@ -84,16 +106,19 @@ class PoseCorrection:
     def __post_init__(self):
         check_integer_fields(self, {"size": (16, 4096), "patch": (3, 63), "radius": (1, 64), "points": (3, 100_000),
                                     "min_matches": (3, 100_000), "rounds": (1, 100), "iterations": (1, 100),
+                                    "depth_median": (1, 999), "depth_anchor": (0, 100_000),
                                     "seed": (0, 2**63 - 1)}, lambda name: f"pose correction {name}")
-        if self.patch % 2 == 0:
-            raise InputError(f"pose correction patch must be odd, got {self.patch}")
+        for name in ("patch", "depth_median"):
+            if getattr(self, name) % 2 == 0:
+                raise InputError(f"pose correction {name} must be odd, got {getattr(self, name)}")
         if self.loss not in LOSSES:
             raise InputError(f"pose correction loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
-        for name in ("warp", "carry"):
+        for name in ("warp", "carry", "depth"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"pose correction {name} must be true or false, got {getattr(self, name)!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("min_texture", 0.0, math.inf), ("min_gain", 0.0, 1.0),
-                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf),
+                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf), ("depth_sigma", 0.0, 1e4),
+                             ("depth_max", 0.0, 0.5),
                              ("silhouette_slack", 0.0, 1.0)):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
@@ -258,6 +283,61 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
     return rot, shift, before, _robust_cost(np.linalg.norm(uv - targets, axis=1), robust_px, loss)
 
 
+def fit_depth(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, camera: Camera, iterations: int = 10,
+              robust_px: float = 2.0, loss: str = "cauchy") -> tuple[float, float, float]:
+    """The shift along the camera's line of sight to ``centre`` (``alpha`` times ``centre`` minus the camera's
+    position: the depth scales by 1 + alpha, the image position of ``centre`` stays) that moves ``points`` [N, 3] so
+    that they project onto ``targets`` [N, 2] (pixels of ``camera``), by iteratively reweighted Gauss-Newton on the
+    robust reprojection error, from no shift. Returns (alpha, cost before, cost after); alpha is 0 where no step
+    lowered the cost."""
+    basis = np.stack(camera.basis())  # world -> camera axes
+    f = camera.focal_px
+    pos = np.asarray(camera.position)
+    cam0 = (points - pos) @ basis.T
+    dcam = basis @ (centre - pos)  # d(camera coordinates) / d alpha, the same for every point
+
+    def project(alpha):
+        cam = cam0 + alpha * dcam
+        uv = np.stack([0.5 * camera.width + f * cam[:, 0] / cam[:, 2], 0.5 * camera.height - f * cam[:, 1] / cam[:, 2]], -1)
+        return cam, uv
+
+    def cost(uv):
+        return _robust_cost(np.linalg.norm(uv - targets, axis=1), robust_px, loss)
+
+    before = best = cost(project(0.0)[1])
+    alpha = best_alpha = 0.0
+    for _ in range(iterations):
+        cam, uv = project(alpha)
+        r = uv - targets
+        x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
+        jac = np.stack([f * (dcam[0] * z - x * dcam[2]) / z ** 2, -f * (dcam[1] * z - y * dcam[2]) / z ** 2], -1)
+        w = _robust_weights(np.linalg.norm(r, axis=1), robust_px, loss)[:, None]
+        alpha = alpha - float((w * jac * r).sum() / max((w * jac * jac).sum(), 1e-12))
+        now = cost(project(alpha)[1])
+        if now < best:
+            best, best_alpha = now, alpha
+    return best_alpha, before, best
+
+
+def _smoothed_depths(fitted: dict[int, float], count: int, median: int, sigma: float) -> np.ndarray:
+    """The depth shifts ``fitted`` {frame: shift}, as a running median over the frames that have one, placed in
+    ``count`` frames (0 elsewhere and at frame 0), then smoothed by a Gaussian of ``sigma`` frames. -> [count]."""
+    from scipy.ndimage import gaussian_filter1d, median_filter
+
+    out = np.zeros(count)
+    if not fitted:
+        return out
+    frames = np.array(sorted(fitted))
+    values = np.array([fitted[t] for t in frames])
+    if median > 1 and len(values) >= median:
+        values = median_filter(values, median, mode="nearest")
+    out[frames] = values
+    if sigma > 0:
+        out = gaussian_filter1d(out, sigma, mode="nearest")
+    out[0] = 0.0
+    return out
+
+
 def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, positions: np.ndarray, camera: Camera,
                   config: PoseCorrection = PoseCorrection(), masks: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """``positions`` [T, V, 3] (frame 0 = ``vertices``, the reference) with each later frame's rigid motion
@@ -284,7 +364,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             raise InputError(f"pose correction needs masks [T, H, W] of the frames' size {tuple(frames.shape[:3])}, "
                              f"got {tuple(masks.shape)}")
     report = {"frames_corrected": 0, "frames": t_count - 1, "matches_mean": 0.0, "frames_carried": 0,
-              "frames_off_silhouette": 0}
+              "frames_off_silhouette": 0, "frames_depth": 0, "depth_mean_abs": 0.0}
     if t_count < 2:
         return out, report
     scale = min(1.0, c.size / max(height, width))
@@ -369,6 +449,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         return 1.0 - float(on.mean())
 
     matches_total = fits = 0
+    depths: dict[int, float] = {}  # frame -> fitted shift along the line of sight to its centroid (world units)
     previous = None  # the previous frame's kept correction (rotation about the centroid, centroid shift)
     for t in range(1, t_count):
         net = np.asarray(out[t], np.float64)
@@ -406,5 +487,24 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             report["frames_carried"] += frame is not own[0]
             matches_total, fits = matches_total + sum(kept), fits + len(kept)
             previous = (_best_rotation(net, frame), frame.mean(0) - net.mean(0))
+        if c.depth and candidates:  # the scale of the matches of the corrected frame: its depth
+            frame = out[t].astype(np.float64)
+            q, _, target, ok = matches(frame, ncc_map, box)
+            if ok.sum() >= c.min_matches:
+                centre = frame.mean(0)
+                alpha, _, _ = fit_depth(q[ok], target[ok], centre, cam, robust_px=c.robust_px, loss=c.loss)
+                if abs(alpha) <= c.depth_max:
+                    depths[t] = alpha * float(np.linalg.norm(centre - pos))
     report["matches_mean"] = matches_total / max(fits, 1)
+    early = [depths[t] for t in sorted(depths) if t <= c.depth_anchor]
+    if early:  # the first frames hardly move in depth: what their fits find is the network's error of size
+        bias = float(np.median(early))
+        depths = {t: d - bias for t, d in depths.items()}
+    if depths:
+        shifts = _smoothed_depths(depths, t_count, c.depth_median, c.depth_sigma)
+        for t in range(1, t_count):
+            ray = out[t].mean(0).astype(np.float64) - pos
+            out[t] = out[t] + (shifts[t] * ray / np.linalg.norm(ray)).astype(np.float32)
+        report["frames_depth"] = len(depths)
+        report["depth_mean_abs"] = float(np.abs(shifts[1:]).mean())
     return out, report

@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -362,12 +362,12 @@ def cases(size: int, assets_dir: Path | None, quick: bool = False,
 def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.CHAMFER_SAMPLES,
         assets_dir: Path | None = DEFAULT_ASSETS_DIR, quick: bool = False, overwrite: bool = False,
         quiet: bool = False, only: list[str] | None = None, checkpoint: str | Path | None = None,
-        shaded: bool = False, pose_correction: bool = True) -> list[dict]:
+        shaded: bool = False, pose_correction: bool = True, pose_depth: bool = False) -> list[dict]:
     """Every method on every case (or the ``only`` ones); ``checkpoint``: the network that ``raw`` and the
     refined methods start from (default the shipped one) for this run only, recorded (path and SHA-256) in
     each of their rows and in the summary; ``shaded``: the input views drawn by :func:`shade_input`;
     ``pose_correction``: the network's frames corrected by :mod:`feedforward.pose` (default settings, as the
-    product does; False: the network alone), recorded in the summary."""
+    product does; False: the network alone; ``pose_depth``: with its depth fit), recorded in the summary."""
     from feedforward.checkpoint import checkpoint_files
     from feedforward.predict import SHIPPED_CHECKPOINT
 
@@ -388,8 +388,9 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
         from feedforward.predict import DEFAULT_POSE_CORRECTION
 
         # a bad file is an InputError here, before any case runs
+        correction = replace(DEFAULT_POSE_CORRECTION, depth=pose_depth) if pose_correction else None
         _PREDICTORS["raw"] = MotionPredictor.from_checkpoint(checkpoint or SHIPPED_CHECKPOINT,
-                                                             pose_correction=DEFAULT_POSE_CORRECTION if pose_correction else None)
+                                                             pose_correction=correction)
         return _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only, checkpoint, shaded,
                     inputs)
     finally:
@@ -463,6 +464,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--pose-correction", action=argparse.BooleanOptionalAction, default=True,
                         help="correct each frame's rigid motion after the network by matching frame-0 patches "
                              "(feedforward/pose.py; default settings; on by default, as in the refine command)")
+    parser.add_argument("--pose-depth", action="store_true",
+                        help="with the pose correction, also fit each frame's depth to the scale of its matches "
+                             "(PoseCorrection.depth; off by default, as in the refine command)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -474,7 +478,7 @@ def main(argv: list[str]) -> int:
     run([m.strip() for m in args.methods.split(",") if m.strip()], Path(args.out), args.size, args.samples,
         assets, args.quick, args.overwrite, args.quiet,
         [c.strip() for c in args.cases.split(",") if c.strip()] or None, args.checkpoint, args.shaded_input,
-        args.pose_correction)
+        args.pose_correction, args.pose_depth)
     return 0
 
 

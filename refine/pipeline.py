@@ -17,7 +17,7 @@ import math
 import os
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,8 @@ class CommandConfig:
     """Network checkpoint (.safetensors; default: feedforward/checkpoints/motion_rigid.safetensors)."""
     pose_correction: str = "auto"
     """After the network, correct each frame's rigid motion by matching frame-0 patches of the input video (feedforward/pose.py; docs/network.md, "Pose correction"): auto (on, except with --mode retarget), on, off."""
+    pose_depth: bool = False
+    """With the pose correction, also move each frame along the line of sight to fit the scale of its matches (off by default: better on the procedural benchmark, worse on the real assets, where the network gets the mesh's size wrong; docs/network.md, "Depth from the scale of the matches")."""
     align: str = "auto"
     """Similarity alignment of the mesh to frame 0: auto (when the frame-0 IoU is below --align-iou), on, off."""
     align_iou: float = 0.6
@@ -338,6 +340,9 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         raise InputError("--pose-correction matches the mesh's own points in the video; with --mode retarget the "
                          "mesh is another object")
     correct = config.pose_correction == "on" or (config.pose_correction == "auto" and rcfg.mode != "retarget")
+    if config.pose_depth and not correct:
+        raise InputError("--pose-depth is part of the pose correction, which is off here (--pose-correction off, or "
+                         "auto with --mode retarget)")
     console = console or make_console(config.quiet)
     out = Path(config.out)
     from feedforward.checkpoint import checkpoint_files
@@ -401,8 +406,9 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         # feed-forward prediction (the input view: the first video)
         from feedforward.predict import DEFAULT_POSE_CORRECTION, MotionPredictor
 
+        settings = replace(DEFAULT_POSE_CORRECTION, depth=config.pose_depth)
         predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT,
-                                                    pose_correction=DEFAULT_POSE_CORRECTION if correct else None)
+                                                    pose_correction=settings if correct else None)
         predictor.seed = rcfg.seed
         image = predictor.model.config.image_size
         _, frames0, _ = inputs.views[0]
@@ -461,6 +467,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
             "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "pose_correction": predictor.pose_report,
+            "pose_settings": predictor.pose_correction.to_dict() if predictor.pose_correction is not None else None,
             "metrics": metrics,
             "refinement": refinement, "timings": timings, "memory_estimate_gb": need,
             "environment": {"python": platform.python_version(), "variant": renderer.mi.variant(),

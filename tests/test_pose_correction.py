@@ -3,6 +3,7 @@ step on a rendered turning sphere, through the predictor and the benchmark."""
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +12,8 @@ import trimesh
 
 from feedforward.model import MotionNetwork, NetworkConfig
 from feedforward.pose import (PoseCorrection, _best_in_window, _correlations, _robust_cost, _robust_weights, _rodrigues,
-                              correct_poses, fit_correction, tangent_frames, warped_templates)
+                              _smoothed_depths, correct_poses, fit_correction, fit_depth, tangent_frames,
+                              warped_templates)
 from feedforward.predict import MotionPredictor
 from regularizers.arap import rotation_from_covariance
 from render.camera import default_camera
@@ -64,6 +66,44 @@ def test_fit_recovers_a_rigid_correction_from_its_projections(outliers, loss):
     assert abs(np.dot(got_shift, cam.basis()[2])) < 1e-12  # never along the camera's axis
 
 
+@pytest.mark.parametrize("outliers, loss", [(0.0, "cauchy"), (0.2, "cauchy"), (0.2, "huber")])
+def test_depth_fit_recovers_a_shift_along_the_line_of_sight(outliers, loss):
+    """Exact projections of points moved along the line of sight to their centre give back the shift (the
+    centre's image position does not move); a fifth of wild matches does not pull it far."""
+    rng = np.random.default_rng(1)
+    cam = default_camera(128, 128)
+    points = rng.uniform(-0.4, 0.4, (300, 3))
+    centre = points.mean(0)
+    ray = centre - np.asarray(cam.position)
+    alpha = -0.025  # 2.5% nearer: the object looks 2.6% larger
+    targets = _project(cam, points + alpha * ray)
+    bad = rng.random(len(points)) < outliers
+    targets[bad] += rng.uniform(-15, 15, (int(bad.sum()), 2))
+    got, before, after = fit_depth(points, targets, centre, cam, loss=loss)
+    assert abs(got - alpha) < (1e-8 if outliers == 0 else 1e-3 if loss == "cauchy" else 2e-3)  # huber: less robust
+    at_truth = _robust_cost(np.linalg.norm(_project(cam, points + alpha * ray) - targets, axis=1), 2.0, loss)
+    assert after < before and after <= at_truth + 1e-6  # no worse than the true shift, outliers and all
+    np.testing.assert_allclose(_project(cam, centre[None] + got * ray), _project(cam, centre[None]), atol=1e-9)
+
+
+def test_depth_fit_keeps_no_step_that_does_not_lower_the_cost():
+    rng = np.random.default_rng(2)
+    cam = default_camera(128, 128)
+    points = rng.uniform(-0.4, 0.4, (50, 3))
+    assert fit_depth(points, _project(cam, points), points.mean(0), cam) == (0.0, 0.0, 0.0)
+
+
+def test_depth_shifts_are_smoothed_over_time():
+    """A running median over the frames with a fit removes a lone wild one; frames without a fit count as no
+    shift; the Gaussian then spreads the shifts over neighbouring frames; frame 0 never moves."""
+    fitted = {1: 0.02, 2: 0.02, 3: 0.5, 4: 0.02, 5: 0.02}
+    np.testing.assert_allclose(_smoothed_depths(fitted, 8, 5, 0.0), [0, 0.02, 0.02, 0.02, 0.02, 0.02, 0, 0])
+    np.testing.assert_allclose(_smoothed_depths(fitted, 8, 1, 0.0), [0, 0.02, 0.02, 0.5, 0.02, 0.02, 0, 0])
+    smooth = _smoothed_depths(fitted, 8, 5, 1.0)
+    assert smooth[0] == 0 and 0 < smooth[6] < smooth[5] < 0.02 and np.all(smooth[1:] <= 0.02 + 1e-12)
+    np.testing.assert_array_equal(_smoothed_depths({}, 5, 5, 4.0), np.zeros(5))
+
+
 def test_matching_finds_a_shifted_patch_under_a_change_of_brightness():
     image = torch.rand(3, 40, 50, generator=torch.Generator().manual_seed(0))
     moved = torch.roll(image, shifts=(3, -4), dims=(1, 2)) * 0.6 + 0.2  # content moves 3 down, 4 left
@@ -111,8 +151,9 @@ def test_warped_patches_match_a_turned_surface_better_than_frame_0_patches():
     assert 1 - score(warped) < 0.25 * (1 - score(plain))  # the mismatch left by the turn falls fourfold
 
 
-def _turning_sphere(angles_deg, textured=True, drift=0.0):
-    """A textured ellipsoid turning about the vertical axis (and drifting right), rendered from the front."""
+def _turning_sphere(angles_deg, textured=True, drift=0.0, approach=0.0):
+    """A textured ellipsoid turning about the vertical axis (and drifting right, and towards the camera), rendered
+    from the front."""
     from render.renderer import RenderConfig, Renderer
 
     m = trimesh.creation.icosphere(subdivisions=4, radius=0.35)
@@ -124,7 +165,7 @@ def _turning_sphere(angles_deg, textured=True, drift=0.0):
         colors = np.clip(0.5 + 0.25 * noise, 0.05, 1)
     else:
         colors = np.full_like(v, 0.6)
-    gt = np.stack([v @ _rodrigues(np.array([0.0, math.radians(a), 0.0])).T + [drift * i, 0, 0]
+    gt = np.stack([v @ _rodrigues(np.array([0.0, math.radians(a), 0.0])).T + [drift * i, 0, approach * i]
                    for i, a in enumerate(angles_deg)])
     cam = default_camera(SIZE, SIZE)
     rgb, _ = Renderer(f, colors.astype(np.float32), RenderConfig(spp=8)).render_numpy(gt.astype(np.float32), cam, seed=1)
@@ -145,6 +186,39 @@ def test_correction_recovers_the_turn_that_a_static_prediction_misses():
         np.testing.assert_allclose(d(out[t]), d(static[t]), atol=1e-4)
     err = lambda p: np.mean(np.sum((p - gt) ** 2, -1))
     assert err(out) < 0.2 * err(static)
+
+
+def test_depth_fit_follows_an_approach_that_the_rigid_correction_misses():
+    """An ellipsoid turning by 2 degrees and coming 0.015 nearer the camera each frame, a network that predicts no
+    motion: the rigid correction (the default) never moves the mesh along the camera's axis; with the depth fit
+    each frame's depth is found within a quarter of the approach (a turn's error is taken for part of the scale:
+    with 4 degrees a frame, the fifth frame's fit finds 62%), and smoothed over time it still takes most of the
+    error away. A fit beyond ``depth_max`` is dropped; ``depth_anchor`` takes the first frames' fits for the
+    network's error of size."""
+    step = 0.015
+    v, f, _, gt, frames, cam = _turning_sphere([0, 2, 4, 6, 8, 10], approach=step)
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    depth_of = lambda out: out.mean(1)[1:, 2]
+    rigid, report = correct_poses(frames, v, f, static, cam)
+    assert report["frames_corrected"] == 5 and report["frames_depth"] == 0
+    np.testing.assert_allclose(gt.mean(1)[1:, 2] - depth_of(rigid), step * np.arange(1, 6), atol=2e-3)
+    each_frame = PoseCorrection(depth=True, depth_median=1, depth_sigma=0.0, depth_anchor=0)
+    each, report = correct_poses(frames, v, f, static, cam, each_frame)
+    assert report["frames_depth"] == 5
+    assert np.all(np.abs(depth_of(each) - gt.mean(1)[1:, 2]) < 0.25 * step * np.arange(1, 6))
+    err = lambda p: np.mean(np.sum((p - gt) ** 2, -1))
+    assert err(each) < 0.5 * err(rigid)
+    smoothed, report = correct_poses(frames, v, f, static, cam, PoseCorrection(depth=True, depth_anchor=0))
+    assert np.abs(depth_of(smoothed) - gt.mean(1)[1:, 2]).mean() < 0.4 * np.abs(depth_of(rigid) - gt.mean(1)[1:, 2]).mean()
+    assert report["depth_mean_abs"] > 0.5 * step * 3
+    # a bound below the smallest fit (0.015 of the distance of 2.2 is 0.7%) drops every fit: the rigid result
+    capped, report = correct_poses(frames, v, f, static, cam, PoseCorrection(depth=True, depth_max=0.004))
+    assert report["frames_depth"] == 0
+    np.testing.assert_array_equal(capped, rigid)
+    # anchored on frames 1-3, the median of their fits is taken off every frame: the mesh moves the same less
+    anchored, _ = correct_poses(frames, v, f, static, cam, replace(each_frame, depth_anchor=3))
+    less = depth_of(each) - depth_of(anchored)
+    np.testing.assert_allclose(less, np.median(depth_of(each)[:3] - depth_of(rigid)[:3]), atol=2e-4)
 
 
 def test_carrying_the_previous_correction_follows_a_turn_too_far_for_one_search():
@@ -219,13 +293,14 @@ def test_predictor_applies_the_correction_on_the_frames_it_is_given():
     assert err(out) < 0.3 * err(plain)
 
 
-def test_benchmark_records_the_correction(tmp_path):
+@pytest.mark.parametrize("depth", [False, True])
+def test_benchmark_records_the_correction(tmp_path, depth):
     from refine import benchmark as B
 
     rows = B.run(["raw"], tmp_path / "b", size=40, samples=2000, assets_dir=None, quick=True, quiet=True,
-                 pose_correction=True)
+                 pose_correction=True, pose_depth=depth)
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
-    assert summary["pose_correction"] == PoseCorrection().to_dict()
+    assert summary["pose_correction"] == PoseCorrection(depth=depth).to_dict()
     assert all(np.isfinite(r["metrics"]["rec_mse"]) for r in rows)
 
 
@@ -235,7 +310,13 @@ def test_benchmark_records_the_correction(tmp_path):
                                                    ("warp", "yes", "warp must be true or false"),
                                                    ("carry", 1, "carry must be true or false"),
                                                    ("support_px", 0.0, "support_px"),
-                                                   ("silhouette_slack", 1.5, "silhouette_slack")])
+                                                   ("silhouette_slack", 1.5, "silhouette_slack"),
+                                                   ("depth", "on", "depth must be true or false"),
+                                                   ("depth_median", 4, "depth_median must be odd"),
+                                                   ("depth_median", 0, "depth_median"),
+                                                   ("depth_sigma", -1.0, "depth_sigma"),
+                                                   ("depth_max", 0.6, "depth_max"),
+                                                   ("depth_anchor", -1, "depth_anchor")])
 def test_bad_settings_are_refused(field, value, message):
     with pytest.raises(InputError, match=message):
         PoseCorrection(**{field: value})

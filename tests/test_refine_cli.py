@@ -220,7 +220,18 @@ def test_retarget_fast_mode_skips_the_pose_correction_by_default(tiny, tmp_path)
         out = tmp_path / name
         assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0",
                      "--decode-size", str(SIZE), "--quiet", "--no-compare-video", *extra]) == 0
-        assert json.loads((out / "report.json").read_text())["pose_correction"] is None
+        report = json.loads((out / "report.json").read_text())
+        assert report["pose_correction"] is None and report["pose_settings"] is None
+
+
+def test_pose_depth_reaches_the_pose_correction(tiny, tmp_path):
+    """--pose-depth turns on the correction's depth fit (off by default); the report records the settings."""
+    for extra, depth in ([], False), (["--pose-depth"], True):
+        out = tmp_path / str(depth)
+        assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0",
+                     "--decode-size", str(SIZE), "--quiet", "--no-compare-video", *extra]) == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["pose_settings"]["depth"] is depth and "frames_depth" in report["pose_correction"]
 
 
 BAD = [
@@ -235,6 +246,8 @@ BAD = [
     (["{video}", "--mesh", "{mesh}", "--mode", "dance"], "mode"),
     (["{video}", "--mesh", "{mesh}", "--mode", "retarget", "--pose-correction", "on"], "another object"),
     (["{video}", "--mesh", "{mesh}", "--pose-correction", "sometimes"], "pose-correction must be auto, on or off"),
+    (["{video}", "--mesh", "{mesh}", "--pose-correction", "off", "--pose-depth"], "pose-depth is part of the pose"),
+    (["{video}", "--mesh", "{mesh}", "--mode", "retarget", "--pose-depth"], "pose-depth is part of the pose"),
     (["{video}", "--mesh", "{mesh}", "--fps", "-1"], "fps"),
     (["{video}", "--mesh", "{mesh}", "--camera", "{corrupt}"], "camera"),
     (["{video}", "{video}", "--mesh", "{mesh}"], "camera"),
