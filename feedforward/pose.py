@@ -91,11 +91,12 @@ class PoseCorrection:
     depth_sigma: float = 4.0
     """Standard deviation in frames of the Gaussian that smooths the depth shifts over all frames (0: none)."""
     depth_max: float = 0.05
-    """A frame's depth fit is dropped when it moves the mesh by more than this fraction of its distance from the
-    camera (5%: 0.11 at the default camera's distance of 2.2)."""
+    """A frame's depth fit is dropped when, after ``depth_anchor``'s correction, it moves the mesh by more than
+    this fraction of its distance from the camera (5%: 0.11 at the default camera's distance of 2.2)."""
     depth_anchor: int = 3
     """The median of the depth fits of frames 1 to this one is taken for the network's own error of size, not
-    motion (the object hardly moves in depth in its first frames), and taken off every fit (0: none)."""
+    motion (the object hardly moves in depth in its first frames), and taken off every fit (0: none; a clip of at
+    most this many frames after frame 0 is thus never moved in depth)."""
     silhouette_slack: float = 0.1
     """A correction is kept only where the share of the mesh's vertices that project onto the background (off
     the frame's foreground mask, dilated by one pixel at ``size``) rises by at most this much over the network's
@@ -320,8 +321,9 @@ def fit_depth(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, camer
 
 
 def _smoothed_depths(fitted: dict[int, float], count: int, median: int, sigma: float) -> np.ndarray:
-    """The depth shifts ``fitted`` {frame: shift}, as a running median over the frames that have one, placed in
-    ``count`` frames (0 elsewhere and at frame 0), then smoothed by a Gaussian of ``sigma`` frames. -> [count]."""
+    """The depth shifts ``fitted`` {frame: shift}, as a running median of ``median`` (odd; fewer fits: the
+    largest odd window they fill) over the frames that have one, placed in ``count`` frames (0 elsewhere and at
+    frame 0), then smoothed by a Gaussian of ``sigma`` frames. -> [count]."""
     from scipy.ndimage import gaussian_filter1d, median_filter
 
     out = np.zeros(count)
@@ -329,7 +331,8 @@ def _smoothed_depths(fitted: dict[int, float], count: int, median: int, sigma: f
         return out
     frames = np.array(sorted(fitted))
     values = np.array([fitted[t] for t in frames])
-    if median > 1 and len(values) >= median:
+    median = min(median, len(values) - 1 + len(values) % 2)  # the largest odd window that fits
+    if median > 1:
         values = median_filter(values, median, mode="nearest")
     out[frames] = values
     if sigma > 0:
@@ -449,7 +452,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         return 1.0 - float(on.mean())
 
     matches_total = fits = 0
-    depths: dict[int, float] = {}  # frame -> fitted shift along the line of sight to its centroid (world units)
+    depths = {}  # frame -> (fitted shift along the line of sight to its centroid, its distance), world units
     previous = None  # the previous frame's kept correction (rotation about the centroid, centroid shift)
     for t in range(1, t_count):
         net = np.asarray(out[t], np.float64)
@@ -492,14 +495,15 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             q, _, target, ok = matches(frame, ncc_map, box)
             if ok.sum() >= c.min_matches:
                 centre = frame.mean(0)
-                alpha, _, _ = fit_depth(q[ok], target[ok], centre, cam, robust_px=c.robust_px, loss=c.loss)
-                if abs(alpha) <= c.depth_max:
-                    depths[t] = alpha * float(np.linalg.norm(centre - pos))
+                alpha, before, after = fit_depth(q[ok], target[ok], centre, cam, robust_px=c.robust_px, loss=c.loss)
+                if after < before:
+                    distance = float(np.linalg.norm(centre - pos))
+                    depths[t] = (alpha * distance, distance)
     report["matches_mean"] = matches_total / max(fits, 1)
-    early = [depths[t] for t in sorted(depths) if t <= c.depth_anchor]
-    if early:  # the first frames hardly move in depth: what their fits find is the network's error of size
-        bias = float(np.median(early))
-        depths = {t: d - bias for t, d in depths.items()}
+    early = [depths[t][0] for t in sorted(depths) if t <= c.depth_anchor]
+    # the first frames hardly move in depth: what their fits find is the network's error of size
+    bias = float(np.median(early)) if early else 0.0
+    depths = {t: d - bias for t, (d, distance) in depths.items() if abs(d - bias) <= c.depth_max * distance}
     if depths:
         shifts = _smoothed_depths(depths, t_count, c.depth_median, c.depth_sigma)
         for t in range(1, t_count):

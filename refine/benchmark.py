@@ -376,6 +376,8 @@ def run(methods: list[str], out: Path, size: int = 256, samples: int = metrics.C
     check_output_dir(out, overwrite, inputs)
     if not methods:
         raise InputError(f"no method given; available: {', '.join(METHODS)}")
+    if pose_depth and not pose_correction:
+        raise InputError("--pose-depth is part of the pose correction, which --no-pose-correction turns off")
     if not 1 <= samples <= 10**7:
         raise InputError(f"samples must lie in [1, 10000000], got {samples}")
     unknown = [m for m in methods if m not in METHODS]

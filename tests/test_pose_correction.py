@@ -83,14 +83,19 @@ def test_depth_fit_recovers_a_shift_along_the_line_of_sight(outliers, loss):
     assert abs(got - alpha) < (1e-8 if outliers == 0 else 1e-3 if loss == "cauchy" else 2e-3)  # huber: less robust
     at_truth = _robust_cost(np.linalg.norm(_project(cam, points + alpha * ray) - targets, axis=1), 2.0, loss)
     assert after < before and after <= at_truth + 1e-6  # no worse than the true shift, outliers and all
-    np.testing.assert_allclose(_project(cam, centre[None] + got * ray), _project(cam, centre[None]), atol=1e-9)
 
 
 def test_depth_fit_keeps_no_step_that_does_not_lower_the_cost():
+    """From exact projections no step is taken; on matches that no depth explains, the result is never worse
+    than no shift, and a shift is returned only with a lower cost."""
     rng = np.random.default_rng(2)
     cam = default_camera(128, 128)
     points = rng.uniform(-0.4, 0.4, (50, 3))
     assert fit_depth(points, _project(cam, points), points.mean(0), cam) == (0.0, 0.0, 0.0)
+    for seed in range(20):
+        targets = _project(cam, points) + np.random.default_rng(seed).normal(0, 4, (50, 2))
+        alpha, before, after = fit_depth(points, targets, points.mean(0), cam, iterations=3)
+        assert after <= before and (alpha == 0) == (after == before)
 
 
 def test_depth_shifts_are_smoothed_over_time():
@@ -102,6 +107,8 @@ def test_depth_shifts_are_smoothed_over_time():
     smooth = _smoothed_depths(fitted, 8, 5, 1.0)
     assert smooth[0] == 0 and 0 < smooth[6] < smooth[5] < 0.02 and np.all(smooth[1:] <= 0.02 + 1e-12)
     np.testing.assert_array_equal(_smoothed_depths({}, 5, 5, 4.0), np.zeros(5))
+    # fewer fits than the window: the largest odd window they fill still removes the wild one
+    np.testing.assert_allclose(_smoothed_depths({1: 0.02, 2: 0.5, 3: 0.02}, 5, 5, 0.0), [0, 0.02, 0.02, 0.02, 0])
 
 
 def test_matching_finds_a_shifted_patch_under_a_change_of_brightness():
@@ -212,7 +219,7 @@ def test_depth_fit_follows_an_approach_that_the_rigid_correction_misses():
     assert np.abs(depth_of(smoothed) - gt.mean(1)[1:, 2]).mean() < 0.4 * np.abs(depth_of(rigid) - gt.mean(1)[1:, 2]).mean()
     assert report["depth_mean_abs"] > 0.5 * step * 3
     # a bound below the smallest fit (0.015 of the distance of 2.2 is 0.7%) drops every fit: the rigid result
-    capped, report = correct_poses(frames, v, f, static, cam, PoseCorrection(depth=True, depth_max=0.004))
+    capped, report = correct_poses(frames, v, f, static, cam, PoseCorrection(depth=True, depth_max=0.004, depth_anchor=0))
     assert report["frames_depth"] == 0
     np.testing.assert_array_equal(capped, rigid)
     # anchored on frames 1-3, the median of their fits is taken off every frame: the mesh moves the same less
@@ -302,6 +309,15 @@ def test_benchmark_records_the_correction(tmp_path, depth):
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["pose_correction"] == PoseCorrection(depth=depth).to_dict()
     assert all(np.isfinite(r["metrics"]["rec_mse"]) for r in rows)
+
+
+def test_benchmark_refuses_a_depth_fit_without_the_correction(tmp_path):
+    from refine import benchmark as B
+
+    with pytest.raises(InputError, match="pose-depth is part of the pose correction"):
+        B.run(["raw"], tmp_path / "b", size=40, assets_dir=None, quick=True, quiet=True, pose_correction=False,
+              pose_depth=True)
+    assert not (tmp_path / "b").exists()
 
 
 @pytest.mark.parametrize("field, value, message", [("patch", 6, "patch must be odd"), ("radius", 0, "radius"),

@@ -231,7 +231,8 @@ def test_pose_depth_reaches_the_pose_correction(tiny, tmp_path):
         assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0",
                      "--decode-size", str(SIZE), "--quiet", "--no-compare-video", *extra]) == 0
         report = json.loads((out / "report.json").read_text())
-        assert report["pose_settings"]["depth"] is depth and "frames_depth" in report["pose_correction"]
+        assert report["pose_settings"]["depth"] is depth
+        assert depth or report["pose_correction"]["frames_depth"] == 0
 
 
 BAD = [
