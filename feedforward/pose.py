@@ -243,6 +243,12 @@ def warped_templates(image0: torch.Tensor, camera: Camera, points: np.ndarray, t
     return (t / t.norm(dim=1, keepdim=True).clamp_min(1e-6)).view(n, 3, patch, patch).contiguous()
 
 
+def _pixels(cam: np.ndarray, camera: Camera) -> np.ndarray:
+    """Pixels (column, row) of points in ``camera``'s coordinates (right, up, forward) [N, 3] -> [N, 2]."""
+    f = camera.focal_px
+    return np.stack([0.5 * camera.width + f * cam[:, 0] / cam[:, 2], 0.5 * camera.height - f * cam[:, 1] / cam[:, 2]], -1)
+
+
 def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, camera: Camera, iterations: int = 6,
                    robust_px: float = 2.0, loss: str = "cauchy") -> tuple[np.ndarray, np.ndarray, float, float]:
     """The rigid correction (rotation R about ``centre``, translation t across the camera's axis) that moves
@@ -259,7 +265,7 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
     def project(rot, shift):
         a = rel0 @ rot.T
         cam = (a + centre + shift - pos) @ basis.T
-        uv = np.stack([0.5 * camera.width + f * cam[:, 0] / cam[:, 2], 0.5 * camera.height - f * cam[:, 1] / cam[:, 2]], -1)
+        uv = _pixels(cam, camera)
         return a, cam, uv
 
     rot, shift = np.eye(3), np.zeros(3)
@@ -299,7 +305,7 @@ def fit_depth(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, camer
 
     def project(alpha):
         cam = cam0 + alpha * dcam
-        uv = np.stack([0.5 * camera.width + f * cam[:, 0] / cam[:, 2], 0.5 * camera.height - f * cam[:, 1] / cam[:, 2]], -1)
+        uv = _pixels(cam, camera)
         return cam, uv
 
     def cost(uv):
