@@ -178,6 +178,12 @@ def moment_features(frames: torch.Tensor, threshold: float = 0.05) -> torch.Tens
     return torch.cat([m, m - m[:, :1], log_ratio[..., None]], dim=-1)
 
 
+CPU_DECODE_TOKENS = 12288
+"""At inference on the CPU, the decoder takes at most ``decode_chunk`` vertices at once and at most this many
+(vertex, frame) queries: 1024 vertices of a 12-frame clip. Chunks whose activations stay in the cache decode 1.3-1.5 times faster
+than chunks of 4096 vertices (docs/network.md, "Speed of the fast mode"); the result is the same."""
+
+
 class PointEmbed(nn.Module):
     """Fourier features of position plus normal and colour, projected to width d. [..., 9] -> [..., d]."""
 
@@ -251,13 +257,32 @@ class CrossDecoder(nn.Module):
         b, v, d = queries.shape[0], queries.shape[-2], queries.shape[-1]
         t, k, h = motion.shape[1], motion.shape[2], self.heads
         tq = t if per_frame else 1
-        q = self.q_norm(self.q(self.norm_q(queries)).view(b, tq, v, h, d // h)).permute(0, 1, 3, 2, 4)
+        base = queries if per_frame else queries[:, None]  # [B, T or 1, V, d]
         ctx = self.norm_ctx(motion)
+        values = self.v(ctx).view(b, t, k, h, d // h)
+        if not torch.is_grad_enabled():
+            return self._infer(base, ctx, values)
+        q = self.q_norm(self.q(self.norm_q(queries)).view(b, tq, v, h, d // h)).permute(0, 1, 3, 2, 4)
         keys = self.k_norm(self.k(ctx).view(b, t, k, h, d // h)).permute(0, 1, 3, 2, 4)
-        values = self.v(ctx).view(b, t, k, h, d // h).permute(0, 1, 3, 2, 4)
-        y = F.scaled_dot_product_attention(q.expand(b, t, h, v, d // h), keys, values)  # [B, T, h, V, d/h]
-        base = queries if per_frame else queries[:, None]
-        return base + self.out(y.permute(0, 1, 3, 2, 4).reshape(b, t, v, d))
+        y = F.scaled_dot_product_attention(q.expand(b, t, h, v, d // h), keys, values.permute(0, 1, 3, 2, 4))
+        return base + self.out(y.permute(0, 1, 3, 2, 4).reshape(b, t, v, d))  # [B, T, V, d]
+
+    def _infer(self, base: torch.Tensor, ctx: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """The same attention without gradients, rearranged for speed (the same numbers up to rounding; docs/network.md,
+        "Speed of the fast mode"): the query's RMS-norm weight and the 1/sqrt(d/h) scale go to the few keys, the
+        output projection to the values (out(sum_k p_k v_k) = sum_k p_k out(v_k)), and the heads' weighted values
+        are summed by one matrix product per frame. PyTorch's own attention takes its slow, unfused path here
+        (few keys; queries shared across frames or permuted)."""
+        b, tq, v, d = base.shape
+        t, k, h, dh = ctx.shape[1], ctx.shape[2], self.heads, d // self.heads
+        q = F.rms_norm(self.q(self.norm_q(base)).view(b, tq, v, h, dh), (dh,), eps=self.q_norm.eps)
+        keys = self.k_norm(self.k(ctx).view(b, t, k, h, dh)) * (self.q_norm.weight * dh ** -0.5)
+        projected = torch.einsum("btkhe,dhe->bthkd", values, self.out.weight.view(d, h, dh))  # [B, T, h, K, d]
+        scores = torch.matmul(q.permute(0, 1, 3, 2, 4), keys.permute(0, 1, 3, 4, 2))  # [B, T, h, V, K]
+        weights = scores.reshape(-1, k).softmax(-1).view(b, t, h, v, k)  # (softmax is 3 times faster in 2-D)
+        out = (base + self.out.bias).expand(b, t, v, d).reshape(b * t, v, d)
+        return torch.baddbmm(out, weights.permute(0, 1, 3, 2, 4).reshape(b * t, v, h * k),
+                             projected.reshape(b * t, h * k, d)).view(b, t, v, d)
 
 
 class ShapeEncoder(nn.Module):
@@ -409,8 +434,11 @@ class MotionNetwork(nn.Module):
         Shape: motion [B, T, K, d]; vertices/normals/colors [B, V, 3] (rest pose); uv [B, V, 2] projections
         into frame 0 in [-1, 1] (x right, y down) or None; pose from ``encode`` -> [B, T, V, 3]."""
         out = []
-        for start in range(0, vertices.shape[1], self.config.decode_chunk):
-            sl = slice(start, start + self.config.decode_chunk)
+        chunk = self.config.decode_chunk
+        if vertices.device.type == "cpu" and not torch.is_grad_enabled():  # inference: within CPU_DECODE_TOKENS
+            chunk = min(chunk, max(1, CPU_DECODE_TOKENS // (motion.shape[1] * motion.shape[0])))
+        for start in range(0, vertices.shape[1], chunk):
+            sl = slice(start, start + chunk)
             q = self.point_embed(vertices[:, sl], normals[:, sl], colors[:, sl])  # [B, v, d]
             if self.pixel_proj is not None and uv is not None:
                 sampled = F.grid_sample(fmap0, uv[:, sl, None].to(fmap0.dtype), align_corners=False)  # [B, d, v, 1]

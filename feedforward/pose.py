@@ -38,8 +38,6 @@ import torch.nn.functional as F
 from render.camera import Camera
 from render.errors import InputError, check_integer_fields
 
-from regularizers.arap import rotation_from_covariance
-
 
 LOSSES = ("cauchy", "huber")
 
@@ -182,9 +180,12 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 
 def _best_rotation(ref: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """The rotation that best maps ``ref`` [N, 3] onto ``target`` [N, 3] about their centroids (Procrustes)."""
+    """The rotation that best maps ``ref`` [N, 3] onto ``target`` [N, 3] about their centroids (Procrustes; the
+    formula of :func:`regularizers.arap.rotation_from_covariance`, in numpy: one 3x3 matrix costs less there)."""
     a, b = ref - ref.mean(0), target - target.mean(0)
-    return rotation_from_covariance(torch.from_numpy(a.T @ b), 1e-12).numpy()
+    u, _, vh = np.linalg.svd(a.T @ b + 1e-12 * np.eye(3))
+    det = np.linalg.det(vh.T @ u.T)
+    return vh.T @ (np.array([1.0, 1.0, np.sign(det) + (det == 0)])[:, None] * u.T)
 
 
 def _robust_cost(r: np.ndarray, scale: float, loss: str) -> float:
@@ -219,11 +220,12 @@ def warped_templates(image0: torch.Tensor, camera: Camera, points: np.ndarray, t
     n = len(points)
     eps = 1e-3
     steps = np.stack([points, points + eps * tangents[0], points + eps * tangents[1]])
-    uv0 = camera.project(torch.from_numpy(steps))[0].numpy()
+    project = _projector(camera)
+    uv0 = project(steps)
     jac = np.broadcast_to(np.eye(2), (n, 2, 2))
     if moved is not None:
         rot = _best_rotation(points, moved)
-        uvt = camera.project(torch.from_numpy((steps - points.mean(0)) @ rot.T + moved.mean(0)))[0].numpy()
+        uvt = project((steps - points.mean(0)) @ rot.T + moved.mean(0))
         a0 = np.stack([uv0[1] - uv0[0], uv0[2] - uv0[0]], -1) / eps  # [N, 2, 2]: tangent -> frame-0 pixels
         at = np.stack([uvt[1] - uvt[0], uvt[2] - uvt[0]], -1) / eps  # tangent -> frame-t pixels
         # seen edge-on in either frame, the map is unreliable: such a point keeps its unwarped patch
@@ -244,9 +246,18 @@ def warped_templates(image0: torch.Tensor, camera: Camera, points: np.ndarray, t
 
 
 def _pixels(cam: np.ndarray, camera: Camera) -> np.ndarray:
-    """Pixels (column, row) of points in ``camera``'s coordinates (right, up, forward) [N, 3] -> [N, 2]."""
+    """Pixels (column, row) of points in ``camera``'s coordinates (right, up, forward) [..., 3] -> [..., 2]."""
     f = camera.focal_px
-    return np.stack([0.5 * camera.width + f * cam[:, 0] / cam[:, 2], 0.5 * camera.height - f * cam[:, 1] / cam[:, 2]], -1)
+    return np.stack([0.5 * camera.width + f * cam[..., 0] / cam[..., 2],
+                     0.5 * camera.height - f * cam[..., 1] / cam[..., 2]], -1)
+
+
+def _projector(camera: Camera):
+    """``camera``'s projection of world points [..., 3] to pixels [..., 2] (:meth:`Camera.project`'s, in numpy, its
+    axes found once: this step projects a few hundred points many times a frame)."""
+    basis = np.stack(camera.basis())  # world -> camera axes
+    pos = np.asarray(camera.position, np.float64)
+    return lambda points: _pixels((points - pos) @ basis.T, camera)
 
 
 def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, camera: Camera, iterations: int = 6,
@@ -279,7 +290,8 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
         d_uv[:, 0, 0], d_uv[:, 0, 2] = f / z, -f * x / z ** 2
         d_uv[:, 1, 1], d_uv[:, 1, 2] = -f / z, f * y / z ** 2
         d_world = d_uv @ basis  # [N, 2, 3]
-        jac = np.concatenate([d_world @ -_skew(a), d_world @ across], -1).reshape(-1, 5)  # rotation (left), shift
+        # rotation (left; d_world @ -skew(a) = a x d_world), shift
+        jac = np.concatenate([np.cross(a[:, None], d_world), d_world @ across], -1).reshape(-1, 5)
         norm = np.linalg.norm(r, axis=1)
         w = np.repeat(_robust_weights(norm, robust_px, loss), 2)
         lhs = jac.T @ (w[:, None] * jac) + 1e-9 * np.eye(5)
@@ -415,13 +427,14 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     tangents = tangent_frames(rest_normals)
     fixed = None if c.warp else warped_templates(video[0], cam, points, tangents, None, c.patch)
     pos = np.asarray(cam.position)
+    project = _projector(cam)
 
     def matches(frame, ncc_map, box):
         """The points as ``frame`` [V, 3] places them, their projections, their matches (the centre of the
         best pixel near the projection) and which matches count."""
         q = frame[chosen]
         still = ((rest_normals @ _best_rotation(points, q).T) * (pos - q)).sum(1) > 0  # still facing the camera
-        proj = cam.project(torch.from_numpy(q))[0].numpy()
+        proj = project(q)
         px, ncc = _best_in_window(ncc_map, box, np.floor(proj).astype(np.int64), c.radius)
         return q, proj, px + 0.5, still & (ncc > c.min_ncc)
 
@@ -451,7 +464,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
 
     def off_silhouette(frame, t):
         """Share of the mesh's vertices (in ``frame`` [V, 3]) that project off frame t's foreground."""
-        p = np.floor(cam.project(torch.from_numpy(frame))[0].numpy()).astype(np.int64)
+        p = np.floor(project(frame)).astype(np.int64)
         inside = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
         on = np.zeros(len(p), bool)
         on[inside] = foreground[t][p[inside, 1], p[inside, 0]]
@@ -468,7 +481,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             starts.append((net - centroid) @ previous[0].T + centroid + previous[1])
         # the correlations once per frame, over the box the search windows can reach from either start, with
         # the patches warped by the latest estimate (the carried one when there is one)
-        reach = np.concatenate([cam.project(torch.from_numpy(f[chosen]))[0].numpy() for f in starts])
+        reach = np.concatenate([project(f[chosen]) for f in starts])
         margin = 2 * c.radius
         box = (int(np.clip(np.floor(reach[:, 0].min()) - margin, 0, w - 1)), int(np.clip(np.ceil(reach[:, 0].max()) + margin, 1, w)),
                int(np.clip(np.floor(reach[:, 1].min()) - margin, 0, h - 1)), int(np.clip(np.ceil(reach[:, 1].max()) + margin, 1, h)))

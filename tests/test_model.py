@@ -117,6 +117,46 @@ def test_paper_configuration_is_constructible():
     assert model.num_parameters() > 100_000_000
 
 
+@pytest.mark.parametrize("per_frame", [True, False])
+def test_the_decoders_inference_path_is_its_training_path(per_frame):
+    """Without gradients the decoder rearranges its attention for speed (norm weight and scale on the keys, the
+    output projection on the values); with them it is PyTorch's own attention. The two agree."""
+    from feedforward.model import CrossDecoder
+
+    torch.manual_seed(0)
+    decoder = CrossDecoder(32, 4)
+    for p in decoder.parameters():
+        p.data.normal_(0, 0.4)  # away from the initial norm weights of 1 and biases of 0
+    g = torch.Generator().manual_seed(1)
+    queries = torch.randn(*((2, 5, 37, 32) if per_frame else (2, 37, 32)), generator=g)
+    motion = torch.randn(2, 5, 8, 32, generator=g)
+    trained = decoder(queries, motion)
+    assert trained.requires_grad
+    with torch.no_grad():
+        inferred = decoder(queries, motion)
+    assert inferred.shape == (2, 5, 37, 32)
+    torch.testing.assert_close(inferred, trained.detach(), atol=2e-5, rtol=1e-5)
+    assert (inferred - trained.detach()).abs().max() > 0  # it did take the other path
+
+
+def test_decoding_in_small_chunks_on_the_cpu_gives_the_same_positions(monkeypatch):
+    import feedforward.model as M
+
+    model = MotionNetwork(replace(TINY, decode_chunk=4096)).eval()
+    for p in model.head.parameters():
+        p.data.normal_(0, 0.2)  # the head starts at zero offsets
+    inputs = _inputs(1, 6, 700)
+    with torch.no_grad():
+        whole = model(*inputs)
+        monkeypatch.setattr(M, "CPU_DECODE_TOKENS", 6 * 64)  # chunks of 64 vertices
+        calls = []
+        model.point_embed.register_forward_hook(lambda *a: calls.append(1))
+        chunked = model(*inputs)
+    assert len(calls) == 1 + 11  # the shape encoder's samples, then 700 vertices in chunks of 64
+    torch.testing.assert_close(chunked, whole, atol=0, rtol=0)
+    assert not torch.equal(whole, inputs[4][:, None].expand_as(whole))
+
+
 def test_window_plan_covers_every_frame_once_after_frame_0():
     for t in (1, 5, 256, 257, 1000):
         plans = window_plan(t, 256, 255)

@@ -11,8 +11,8 @@ import torch
 import trimesh
 
 from feedforward.model import MotionNetwork, NetworkConfig
-from feedforward.pose import (PoseCorrection, _best_in_window, _correlations, _robust_cost, _robust_weights, _rodrigues,
-                              _smoothed_depths, correct_poses, fit_correction, fit_depth, tangent_frames,
+from feedforward.pose import (PoseCorrection, _best_in_window, _best_rotation as best_rotation, _correlations,
+                              _projector, _robust_cost, _robust_weights, _rodrigues, _smoothed_depths, correct_poses, fit_correction, fit_depth, tangent_frames,
                               warped_templates)
 from feedforward.predict import MotionPredictor
 from regularizers.arap import rotation_from_covariance
@@ -33,6 +33,24 @@ def _angle(rot):
 def _best_rotation(ref, target):
     a, b = ref - ref.mean(0), target - target.mean(0)
     return rotation_from_covariance(torch.from_numpy((a.T @ b).astype(np.float64)), 1e-12).numpy()
+
+
+def test_numpy_projection_and_rotation_are_the_cameras_and_the_regularizers():
+    """The correction's own numpy forms of Camera.project and of the Procrustes rotation give their numbers."""
+    rng = np.random.default_rng(0)
+    camera = default_camera(96, 64)
+    points = rng.normal(0, 0.3, (50, 3))
+    np.testing.assert_allclose(_projector(camera)(points), _project(camera, points), rtol=0, atol=1e-12)
+    assert _projector(camera)(points.reshape(5, 10, 3)).shape == (5, 10, 2)
+    turn = _rodrigues(np.array([0.3, -0.5, 0.2]))
+    mirror = np.diag([1.0, 1.0, -1.0])  # a reflection: the best rotation is not it
+    for target in (points @ turn.T + 0.1 * rng.normal(size=(50, 3)), points @ mirror.T, points[:1].repeat(50, 0)):
+        rot = best_rotation(points, target)
+        np.testing.assert_allclose(rot, _best_rotation(points, target), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(rot) > 0
+    np.testing.assert_allclose(best_rotation(points, points @ turn.T), turn, atol=1e-10)
+    np.testing.assert_allclose(best_rotation(points, points[:1].repeat(50, 0)), np.eye(3), atol=1e-10)
 
 
 @pytest.mark.parametrize("loss", ["cauchy", "huber"])
