@@ -95,6 +95,11 @@ class PoseCorrection:
     """The median of the depth fits of frames 1 to this one is taken for the network's own error of size, not
     motion (the object hardly moves in depth in its first frames), and taken off every fit (0: none; a clip of at
     most this many frames after frame 0 is thus never moved in depth)."""
+    smooth: float = 1.5
+    """Standard deviation in frames of the Gaussian that smooths the frames' rigid corrections over time (rotations
+    as unit quaternions, shifts as vectors; a frame left as the network gave it counts as no correction; 0: none).
+    Each frame is matched on its own, and its correction is off by a few degrees in either direction from frame to
+    frame, where the true motion is smooth (docs/network.md, "Smoothing the corrections over time")."""
     silhouette_slack: float = 0.1
     """A correction is kept only where the share of the mesh's vertices that project onto the background (off
     the frame's foreground mask, dilated by one pixel at ``size``) rises by at most this much over the network's
@@ -116,7 +121,7 @@ class PoseCorrection:
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"pose correction {name} must be true or false, got {getattr(self, name)!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("min_texture", 0.0, math.inf), ("min_gain", 0.0, 1.0),
-                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf), ("depth_sigma", 0.0, 1e4),
+                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf), ("depth_sigma", 0.0, 1e4), ("smooth", 0.0, 1e4),
                              ("depth_max", 0.0, 0.5),
                              ("silhouette_slack", 0.0, 1.0)):
             value = getattr(self, name)
@@ -359,6 +364,34 @@ def _smoothed_depths(fitted: dict[int, float], count: int, median: int, sigma: f
     return out
 
 
+def _smoothed_corrections(positions: np.ndarray, corrections: dict[int, tuple[np.ndarray, np.ndarray]],
+                          sigma: float) -> np.ndarray:
+    """``positions`` [T, V, 3], whose frames t carry the rigid ``corrections`` {t: (rotation R about the network's
+    centroid, centroid shift s)} (the other frames none), with each correction replaced by the Gaussian average
+    (``sigma`` frames) of all frames' corrections: unit quaternions (of one sign) and shifts averaged, the
+    quaternion normalised. Frame 0 stays. Applied to the corrected frame about its centroid, as R' R^T."""
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.spatial.transform import Rotation
+
+    count = len(positions)
+    rotations = np.broadcast_to(np.eye(3), (count, 3, 3)).copy()
+    shifts = np.zeros((count, 3))
+    for t, (rot, shift) in corrections.items():
+        rotations[t], shifts[t] = rot, shift
+    quats = Rotation.from_matrix(rotations).as_quat()  # (x, y, z, w)
+    quats *= np.where(quats[:, 3:] < 0, -1.0, 1.0)  # corrections are far from a half turn: one sign, w >= 0
+    quats = gaussian_filter1d(quats, sigma, axis=0, mode="nearest")
+    smoothed = Rotation.from_quat(quats / np.linalg.norm(quats, axis=1, keepdims=True)).as_matrix()
+    shifts_smoothed = gaussian_filter1d(shifts, sigma, axis=0, mode="nearest")
+    out = np.array(positions, copy=True)
+    for t in range(1, count):
+        frame = positions[t].astype(np.float64)
+        centroid = frame.mean(0)
+        delta = smoothed[t] @ rotations[t].T
+        out[t] = (frame - centroid) @ delta.T + centroid - shifts[t] + shifts_smoothed[t]
+    return out
+
+
 def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, positions: np.ndarray, camera: Camera,
                   config: PoseCorrection = PoseCorrection(), masks: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """``positions`` [T, V, 3] (frame 0 = ``vertices``, the reference) with each later frame's rigid motion
@@ -472,6 +505,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
 
     matches_total = fits = 0
     depths = {}  # frame -> (fitted shift along the line of sight to its centroid, its distance), world units
+    corrections = {}  # frame -> (rotation about the network's centroid, centroid shift) of the kept correction
     previous = None  # the previous frame's kept correction (rotation about the centroid, centroid shift)
     for t in range(1, t_count):
         net = np.asarray(out[t], np.float64)
@@ -508,7 +542,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             report["frames_corrected"] += 1
             report["frames_carried"] += frame is not own[0]
             matches_total, fits = matches_total + sum(kept), fits + len(kept)
-            previous = (_best_rotation(net, frame), frame.mean(0) - net.mean(0))
+            previous = corrections[t] = (_best_rotation(net, frame), frame.mean(0) - net.mean(0))
         if c.depth and candidates:  # the scale of the matches of the corrected frame: its depth
             frame = out[t].astype(np.float64)
             q, _, target, ok = matches(frame, ncc_map, box)
@@ -519,6 +553,8 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
                     distance = float(np.linalg.norm(centre - pos))
                     depths[t] = (alpha * distance, distance)
     report["matches_mean"] = matches_total / max(fits, 1)
+    if c.smooth > 0 and corrections:
+        out = _smoothed_corrections(out, corrections, c.smooth)
     early = [depths[t][0] for t in sorted(depths) if t <= c.depth_anchor]
     # the first frames hardly move in depth: what their fits find is the network's error of size
     bias = float(np.median(early)) if early else 0.0

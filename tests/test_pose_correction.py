@@ -12,7 +12,8 @@ import trimesh
 
 from feedforward.model import MotionNetwork, NetworkConfig
 from feedforward.pose import (PoseCorrection, _best_in_window, _best_rotation as best_rotation, _correlations,
-                              _projector, _robust_cost, _robust_weights, _rodrigues, _smoothed_depths, correct_poses, fit_correction, fit_depth, tangent_frames,
+                              _projector, _robust_cost, _robust_weights, _rodrigues, _smoothed_corrections,
+                              _smoothed_depths, correct_poses, fit_correction, fit_depth, tangent_frames,
                               warped_templates)
 from feedforward.predict import MotionPredictor
 from regularizers.arap import rotation_from_covariance
@@ -127,6 +128,44 @@ def test_depth_shifts_are_smoothed_over_time():
     np.testing.assert_array_equal(_smoothed_depths({}, 5, 5, 4.0), np.zeros(5))
     # fewer fits than the window: the largest odd window they fill still removes the wild one
     np.testing.assert_allclose(_smoothed_depths({1: 0.02, 2: 0.5, 3: 0.02}, 5, 5, 0.0), [0, 0.02, 0.02, 0.02, 0])
+
+
+def _corrected(net, corrections):
+    """The network's frames ``net`` [T, V, 3] with the rigid ``corrections`` {t: (R about the centroid, shift)}."""
+    out = net.copy()
+    for t, (rot, shift) in corrections.items():
+        c = net[t].mean(0)
+        out[t] = (net[t] - c) @ rot.T + c + shift
+    return out
+
+
+def test_corrections_are_smoothed_over_time():
+    """A correction that jitters from frame to frame about a steady one is pulled to the steady one; a steady
+    correction stays, away from frame 0 (which is the reference, so its correction is none); each frame stays
+    rigid; a frame without a correction gets part of its neighbours'; frame 0 stays."""
+    rng = np.random.default_rng(0)
+    count = 16
+    net = rng.normal(0, 0.3, (1, 60, 3)) + np.linspace(0, 0.2, count)[:, None, None]  # a mesh drifting
+    axis = np.array([0.0, 1.0, 0.0])
+    steady = {t: (_rodrigues(0.2 * axis), np.array([0.01, 0.0, 0.0])) for t in range(1, count)}
+    truth = _corrected(net, steady)
+    smoothed = _smoothed_corrections(truth, steady, 1.5)
+    np.testing.assert_allclose(smoothed[6:], truth[6:], atol=1e-4)
+    assert np.abs(smoothed[1] - truth[1]).max() > 0.01  # frame 1 is pulled towards frame 0's (no correction)
+    jitter = {t: (_rodrigues((0.2 + 0.06 * (-1) ** t) * axis), np.array([0.01 + 0.004 * (-1) ** t, 0, 0]))
+              for t in range(1, count)}
+    out = _smoothed_corrections(_corrected(net, jitter), jitter, 1.5)
+    np.testing.assert_array_equal(out[0], net[0])
+    err = lambda x: np.abs(x[6:12] - truth[6:12]).max()  # away from both ends
+    assert err(out) < 0.01 * err(_corrected(net, jitter))
+    d = lambda x: np.linalg.norm(x[:, None] - x[None], axis=-1)
+    for t in range(1, count):
+        np.testing.assert_allclose(d(out[t]), d(net[t]), atol=1e-9)
+    # frame 10 left as the network gave it, among corrected frames: pulled part of the way
+    gap = {t: v for t, v in steady.items() if t != 10}
+    out = _smoothed_corrections(_corrected(net, gap), gap, 1.5)
+    moved = np.linalg.norm(out[10].mean(0) - net[10].mean(0))
+    assert 0.3 * 0.01 < moved < 0.01
 
 
 def test_matching_finds_a_shifted_patch_under_a_change_of_brightness():
@@ -278,10 +317,16 @@ def test_a_correction_that_moves_the_mesh_off_the_silhouette_is_refused():
     rgb, _ = Renderer(f, colors.astype(np.float32), RenderConfig(spp=8)).render_numpy(static, cam, seed=1)
     still = (rgb[:, 0].max(-1) > 0.05).astype(np.float32)  # the silhouette of the network's (static) frames
     assert still.shape == frames.shape[:3]
-    out, report = correct_poses(frames, v, f, static, cam, PoseCorrection(), masks=still)
+    # without the smoothing over time, a refused frame is the network's own
+    out, report = correct_poses(frames, v, f, static, cam, PoseCorrection(smooth=0.0), masks=still)
     refused = [t for t in range(1, 4) if np.array_equal(out[t], static[t])]
     assert report["frames_off_silhouette"] == len(refused) >= 2
     assert report["frames_corrected"] == 3 - len(refused)
+    # with it (the default), a refused frame gets a share of its neighbours' corrections, less than they have
+    smoothed, _ = correct_poses(frames, v, f, static, cam, PoseCorrection(), masks=still)
+    moved = lambda x, t: np.linalg.norm(x[t] - static[t], axis=1).mean()
+    kept = [t for t in range(1, 4) if t not in refused]
+    assert kept and 0 < max(moved(smoothed, t) for t in refused) < 0.5 * max(moved(out, t) for t in kept)
     loose, report = correct_poses(frames, v, f, static, cam, PoseCorrection(silhouette_slack=1.0), masks=still)
     np.testing.assert_array_equal(loose, own)  # slack 1: no check
     assert report["frames_off_silhouette"] == 0
@@ -350,7 +395,8 @@ def test_benchmark_refuses_a_depth_fit_without_the_correction(tmp_path):
                                                    ("depth_median", 0, "depth_median"),
                                                    ("depth_sigma", -1.0, "depth_sigma"),
                                                    ("depth_max", 0.6, "depth_max"),
-                                                   ("depth_anchor", -1, "depth_anchor")])
+                                                   ("depth_anchor", -1, "depth_anchor"),
+                                                   ("smooth", -0.5, "smooth"), ("smooth", float("inf"), "smooth")])
 def test_bad_settings_are_refused(field, value, message):
     with pytest.raises(InputError, match=message):
         PoseCorrection(**{field: value})
