@@ -180,8 +180,8 @@ def moment_features(frames: torch.Tensor, threshold: float = 0.05) -> torch.Tens
 
 CPU_DECODE_TOKENS = 12288
 """At inference on the CPU, the decoder takes at most ``decode_chunk`` vertices at once and at most this many
-(vertex, frame) queries: 1024 vertices of a 12-frame clip. Chunks whose activations stay in the cache decode 1.3-1.5 times faster
-than chunks of 4096 vertices (docs/network.md, "Speed of the fast mode"); the result is the same."""
+(vertex, frame) queries: 1024 vertices of a 12-frame clip. Chunks whose activations stay in the cache decode 1.3-1.5
+times faster than chunks of 4096 vertices (docs/network.md, "Speed of the fast mode"); the result is the same."""
 
 
 class PointEmbed(nn.Module):

@@ -14,7 +14,9 @@ tangent plane from frame t's image to frame 0's), so that a turned surface is st
 also starts from the previous frame's correction carried over, beside the network's own frame; the carried
 start is kept where clearly more points support its result. A correction that moves the mesh off the frame's
 silhouette (more of its vertices projecting onto the background than the network's frame, by a margin) is
-refused: it fitted the matches of a bend, not the frame's pose.
+refused: it fitted the matches of a bend, not the frame's pose. Last, the frames' corrections are smoothed over
+time (a Gaussian over the frames; a frame without one counts as none): each is fitted to its own frame's matches and
+is off by a few degrees either way from frame to frame.
 
 With ``depth`` (off by default), each corrected frame is also moved along the camera's line of sight to fit the
 scale of its matches, and those shifts are smoothed over time. That fits the benchmark's procedural clips and
@@ -121,8 +123,8 @@ class PoseCorrection:
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"pose correction {name} must be true or false, got {getattr(self, name)!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("min_texture", 0.0, math.inf), ("min_gain", 0.0, 1.0),
-                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf), ("depth_sigma", 0.0, 1e4), ("smooth", 0.0, 1e4),
-                             ("depth_max", 0.0, 0.5),
+                             ("robust_px", 1e-6, math.inf), ("support_px", 1e-6, math.inf), ("depth_sigma", 0.0, 1e4),
+                             ("depth_max", 0.0, 0.5), ("smooth", 0.0, 1e4),
                              ("silhouette_slack", 0.0, 1.0)):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
