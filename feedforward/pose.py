@@ -30,6 +30,7 @@ not benchmark cases (``tests/benchmarks/pose_errors.py --set dev``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
@@ -54,7 +55,7 @@ class PoseCorrection:
     """Side of the matched square patches, in pixels at ``size`` (odd)."""
     radius: int = 12
     """Search radius around the network's projection of each point, in pixels at ``size``."""
-    points: int = 400
+    points: int = 200
     """Surface points (vertices seen and textured in frame 0) matched in every frame."""
     min_ncc: float = 0.7
     """Normalised cross-correlation a match needs to count."""
@@ -134,39 +135,66 @@ class PoseCorrection:
         return asdict(self)
 
 
-def _patch_norms(image: torch.Tensor, patch: int) -> torch.Tensor:
+def _patch_norms(image: torch.Tensor, patch: int, pixels: np.ndarray | None = None) -> torch.Tensor:
     """Norm of every pixel's zero-mean patch (zero-padded, over all its values): how textured it is.
-    [3, H, W] -> [H W]."""
-    p = F.unfold(image[None], patch, padding=patch // 2)[0]
+    [3, H, W] -> [H W]; with ``pixels`` (flat indices [M] into H W), only theirs -> [M]."""
+    if pixels is None:
+        p = F.unfold(image[None], patch, padding=patch // 2)[0]
+    else:  # the same columns as the unfolding's, gathered: [3 patch patch, M]
+        half, width = patch // 2, image.shape[2]
+        padded = F.pad(image, (half, half, half, half))
+        offsets = torch.arange(patch)
+        rows = torch.from_numpy(pixels // width)[None, :] + offsets[:, None]  # [patch, M]
+        cols = torch.from_numpy(pixels % width)[None, :] + offsets[:, None]
+        p = padded[:, rows[:, None, :], cols[None, :, :]].reshape(-1, len(pixels))  # [3, ky, kx, M]
     return (p - p.mean(0, keepdim=True)).norm(dim=0)
+
+
+def _correlation_parts(templates: torch.Tensor, image: torch.Tensor,
+                       box: tuple[int, int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_correlations` as its numerator and denominator: the dot products of every template with every
+    patch in ``box`` [N, y1 - y0, x1 - x0], and the norms of the patches' zero-mean values [y1 - y0, x1 - x0]
+    (at least 1e-6). :func:`_best_in_window` divides only the windows it looks at."""
+    x0, x1, y0, y1 = box
+    patch = templates.shape[-1]
+    half = patch // 2
+    region = F.pad(image, (half, half, half, half))[None, :, y0:y1 + 2 * half, x0:x1 + 2 * half]
+    # channels last (the dot products pixel-major, [y, x, N] in memory): the same numbers, about 10% faster here
+    dots = F.conv2d(region.contiguous(memory_format=torch.channels_last),
+                    templates.contiguous(memory_format=torch.channels_last))[0]
+    ones = torch.ones(1, 3, patch, patch, dtype=image.dtype)
+    total, squares = F.conv2d(region, ones)[0, 0], F.conv2d(region * region, ones)[0, 0]
+    spread = (squares - total * total / (3 * patch * patch)).clamp_min(0).sqrt()
+    return dots, spread.clamp_min(1e-6)
 
 
 def _correlations(templates: torch.Tensor, image: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
     """Normalised cross-correlation of every template [N, 3, p, p] (zero-mean, unit-norm) with the patch
     (zero-padded) centred on every pixel inside ``box`` (column and row ranges [x0, x1) x [y0, y1)) of
     ``image`` [3, H, W] -> [N, y1 - y0, x1 - x0]."""
-    x0, x1, y0, y1 = box
-    patch = templates.shape[-1]
-    half = patch // 2
-    region = F.pad(image, (half, half, half, half))[None, :, y0:y1 + 2 * half, x0:x1 + 2 * half]
-    dots = F.conv2d(region, templates)[0]
-    ones = torch.ones(1, 3, patch, patch, dtype=image.dtype)
-    total, squares = F.conv2d(region, ones)[0, 0], F.conv2d(region * region, ones)[0, 0]
-    spread = (squares - total * total / (3 * patch * patch)).clamp_min(0).sqrt()
-    return dots / spread.clamp_min(1e-6)
+    dots, spread = _correlation_parts(templates, image, box)
+    return dots / spread
 
 
-def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: np.ndarray,
-                    radius: int) -> tuple[np.ndarray, np.ndarray]:
+def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: np.ndarray, radius: int,
+                    spread: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
     """For each template, the pixel within ``radius`` of its centre (column, row; clipped to ``box``) where
-    :func:`_correlations`'s ``ncc`` peaks, and the peak. -> (pixels [N, 2], ncc [N])."""
+    :func:`_correlations`'s ``ncc`` peaks, and the peak (with ``spread``, ``ncc`` and ``spread`` are
+    :func:`_correlation_parts`'s). -> (pixels [N, 2], ncc [N])."""
     x0, x1, y0, y1 = box
     side = 2 * radius + 1
     offsets = torch.arange(-radius, radius + 1)
     cx = (torch.from_numpy(centres[:, 0])[:, None] + offsets).clamp(x0, x1 - 1) - x0  # [N, side]
     cy = (torch.from_numpy(centres[:, 1])[:, None] + offsets).clamp(y0, y1 - 1) - y0
     n, bw = len(centres), x1 - x0
-    window = ncc.view(n, -1).gather(1, (cy[:, :, None] * bw + cx[:, None, :]).view(n, side * side))
+    at = (cy[:, :, None] * bw + cx[:, None, :]).view(-1)  # the windows' pixels in the box, [N side side]
+    if ncc.permute(1, 2, 0).is_contiguous():  # pixel-major in memory, as _correlation_parts gives it
+        flat, index = ncc.permute(1, 2, 0).reshape(-1), at.view(n, -1) * n + torch.arange(n)[:, None]
+    else:
+        flat, index = ncc.reshape(-1), at.view(n, -1) + torch.arange(n)[:, None] * ncc[0].numel()
+    window = flat.index_select(0, index.view(-1)).view(n, -1)
+    if spread is not None:
+        window = window / spread.view(-1).index_select(0, at).view(n, -1)
     score, k = window.max(1)
     pixels = torch.stack([cx.gather(1, (k % side)[:, None])[:, 0] + x0, cy.gather(1, (k // side)[:, None])[:, 0] + y0], -1)
     return pixels.numpy(), score.numpy()
@@ -179,11 +207,28 @@ def _skew(a: np.ndarray) -> np.ndarray:
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(w))
+    """The rotation by the vector ``w`` [3] (axis times angle, radians): I + sin(t) K + (1 - cos(t)) K^2, K the skew
+    matrix of the unit axis (K^2 = k k^T - I), written out: this runs once a Gauss-Newton step."""
+    x, y, z = (float(a) for a in w)
+    theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-12:
         return np.eye(3)
-    k = _skew((w / theta)[None])[0]
-    return np.eye(3) + math.sin(theta) * k + (1 - math.cos(theta)) * (k @ k)
+    x, y, z = x / theta, y / theta, z / theta
+    s, c = math.sin(theta), 1.0 - math.cos(theta)
+    return np.array([[1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y],
+                     [c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x],
+                     [c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y)]])
+
+
+@functools.lru_cache(maxsize=32)
+def _axes(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """``camera``'s axes (right, up, forward) as the rows of [3, 3] (world -> camera), and [3, 9]: a x b_k =
+    a @ skew(b_k) for the axes b_k side by side. Found once per camera: the correction asks many times a frame."""
+    basis = np.stack(camera.basis())
+    basis.flags.writeable = False
+    crosses = np.concatenate(list(_skew(basis)), 1)
+    crosses.flags.writeable = False
+    return basis, crosses
 
 
 def _best_rotation(ref: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -262,7 +307,7 @@ def _pixels(cam: np.ndarray, camera: Camera) -> np.ndarray:
 def _projector(camera: Camera):
     """``camera``'s projection of world points [..., 3] to pixels [..., 2] (:meth:`Camera.project`'s, in numpy, its
     axes found once: this step projects a few hundred points many times a frame)."""
-    basis = np.stack(camera.basis())  # world -> camera axes
+    basis = _axes(camera)[0]  # world -> camera axes
     pos = np.asarray(camera.position, np.float64)
     return lambda points: _pixels((points - pos) @ basis.T, camera)
 
@@ -273,36 +318,36 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
     ``points`` [N, 3] so that they project onto ``targets`` [N, 2] (pixels of ``camera``), by iteratively
     reweighted Gauss-Newton on the robust reprojection error (``loss`` of scale ``robust_px``). Returns (R, t,
     cost before, cost after)."""
-    right, up, forward = camera.basis()
-    basis = np.stack([right, up, forward])  # world -> camera axes
-    across = np.stack([right, up], 1)  # [3, 2]: the translation's two directions
+    basis, crosses = _axes(camera)  # world -> camera axes (right, up, forward); for the Jacobian's cross products
+    across = basis[:2].T  # [3, 2]: the translation's two directions
     f = camera.focal_px
-    pos = np.asarray(camera.position)
+    offset = (centre - np.asarray(camera.position)) @ basis.T  # the centre in camera coordinates
     rel0 = points - centre
+    rows = np.arange(len(points))
 
     def project(rot, shift):
         a = rel0 @ rot.T
-        cam = (a + centre + shift - pos) @ basis.T
-        uv = _pixels(cam, camera)
-        return a, cam, uv
+        cam = a @ basis.T + (offset + basis @ shift)
+        return a, cam, _pixels(cam, camera)
 
     rot, shift = np.eye(3), np.zeros(3)
     _, _, uv = project(rot, shift)
     before = _robust_cost(np.linalg.norm(uv - targets, axis=1), robust_px, loss)
+    jac = np.zeros((len(points), 2, 5))
     for _ in range(iterations):
         a, cam, uv = project(rot, shift)
-        r = (uv - targets)  # [N, 2]
-        x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
-        d_uv = np.zeros((len(points), 2, 3))  # d(u, v) / d(camera coordinates)
-        d_uv[:, 0, 0], d_uv[:, 0, 2] = f / z, -f * x / z ** 2
-        d_uv[:, 1, 1], d_uv[:, 1, 2] = -f / z, f * y / z ** 2
-        d_world = d_uv @ basis  # [N, 2, 3]
-        # rotation (left; d_world @ -skew(a) = a x d_world), shift
-        jac = np.concatenate([np.cross(a[:, None], d_world), d_world @ across], -1).reshape(-1, 5)
-        norm = np.linalg.norm(r, axis=1)
-        w = np.repeat(_robust_weights(norm, robust_px, loss), 2)
-        lhs = jac.T @ (w[:, None] * jac) + 1e-9 * np.eye(5)
-        step = -np.linalg.solve(lhs, jac.T @ (w * r.reshape(-1)))
+        r = uv - targets  # [N, 2]
+        g = f / cam[:, 2]  # d(u, v) / d(camera coordinates): [[g, 0, -g x / z], [0, -g, g y / z]]
+        gx, gy = g * cam[:, 0] / cam[:, 2], g * cam[:, 1] / cam[:, 2]
+        c = (a @ crosses).reshape(-1, 3, 3)  # [N, k, 3]: a x b_k
+        # rotation (left: d(uv)/d(omega) = a x d(uv)/d(world)), shift (across: right and up)
+        jac[:, 0, :3] = g[:, None] * c[:, 0] - gx[:, None] * c[:, 2]
+        jac[:, 1, :3] = gy[:, None] * c[:, 2] - g[:, None] * c[:, 1]
+        jac[rows, 0, 3], jac[rows, 1, 4] = g, -g
+        w = _robust_weights(np.sqrt(r[:, 0] ** 2 + r[:, 1] ** 2), robust_px, loss)
+        j2 = jac.reshape(-1, 5)
+        wj = j2 * np.repeat(w, 2)[:, None]
+        step = -np.linalg.solve(j2.T @ wj + 1e-9 * np.eye(5), wj.T @ r.reshape(-1))
         rot = _rodrigues(step[:3]) @ rot
         shift = shift + across @ step[3:]
     _, _, uv = project(rot, shift)
@@ -449,10 +494,10 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     nearest = np.full(cw * ch, np.inf)
     np.minimum.at(nearest, cell[inside], depth[inside])
     seen = facing & inside & (depth < nearest[cell] + 0.03)
-    texture = _patch_norms(video[0], c.patch)
     pix0 = np.floor(uv).astype(np.int64)
     flat0 = np.clip(pix0[:, 1], 0, h - 1) * w + np.clip(pix0[:, 0], 0, w - 1)
-    chosen = np.nonzero(seen & (texture.numpy()[flat0] > c.min_texture))[0]
+    seen = np.nonzero(seen)[0]
+    chosen = seen[_patch_norms(video[0], c.patch, flat0[seen]).numpy() > c.min_texture]
     if len(chosen) < c.min_matches:
         return out, report
     if len(chosen) > c.points:
@@ -470,15 +515,16 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         q = frame[chosen]
         still = ((rest_normals @ _best_rotation(points, q).T) * (pos - q)).sum(1) > 0  # still facing the camera
         proj = project(q)
-        px, ncc = _best_in_window(ncc_map, box, np.floor(proj).astype(np.int64), c.radius)
+        px, ncc = _best_in_window(ncc_map[0], box, np.floor(proj).astype(np.int64), c.radius, ncc_map[1])
         return q, proj, px + 0.5, still & (ncc > c.min_ncc)
 
     def fit_rounds(frame, ncc_map, box):
         """Match-and-fit rounds from ``frame``, each kept only where it lowers the cost by ``min_gain``.
-        -> (frame, the match counts of the fits kept)."""
+        -> (frame, the match counts of the fits kept, the frame's matches when the last round found them)."""
         kept = []
         for _ in range(c.rounds):
-            q, _, target, ok = matches(frame, ncc_map, box)
+            found = matches(frame, ncc_map, box)
+            q, _, target, ok = found
             if ok.sum() < c.min_matches:
                 break
             centre = frame.mean(0)
@@ -488,12 +534,14 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
                 break
             frame = (frame - centre) @ rot_c.T + centre + shift
             kept.append(int(ok.sum()))
-        return frame, kept
+            found = None
+        return frame, kept, found
 
-    def unsupported(frame, ncc_map, box):
-        """Mean squared distance of the points from their matches, each capped at ``support_px`` (a point
-        without a match counts as capped): lower is a pose that more points support."""
-        _, proj, target, ok = matches(frame, ncc_map, box)
+    def unsupported(rounds, ncc_map, box):
+        """Mean squared distance of the points from their matches in the frame of :func:`fit_rounds`'s
+        ``rounds``, each capped at ``support_px`` (a point without a match counts as capped): lower is a pose that
+        more points support."""
+        _, proj, target, ok = rounds[2] if rounds[2] is not None else matches(rounds[0], ncc_map, box)
         d2 = np.minimum(((proj - target) ** 2).sum(1), c.support_px ** 2)
         return float(np.where(ok, d2, c.support_px ** 2).mean())
 
@@ -523,12 +571,12 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
                int(np.clip(np.floor(reach[:, 1].min()) - margin, 0, h - 1)), int(np.clip(np.ceil(reach[:, 1].max()) + margin, 1, h)))
         templates = fixed if fixed is not None else warped_templates(video[0], cam, points, tangents,
                                                                       starts[-1][chosen], c.patch)
-        ncc_map = _correlations(templates, video[t], box)
+        ncc_map = _correlation_parts(templates, video[t], box)
         own = fit_rounds(net, ncc_map, box)
         candidates = [own] if own[1] else []  # (frame, kept fits), the preferred one first
         if len(starts) > 1:
             carried = fit_rounds(starts[1], ncc_map, box)
-            if unsupported(carried[0], ncc_map, box) < (1 - c.min_gain) * unsupported(own[0], ncc_map, box):
+            if unsupported(carried, ncc_map, box) < (1 - c.min_gain) * unsupported(own, ncc_map, box):
                 candidates.insert(0, carried)
         if candidates and check:
             # a rigid correction that moves the mesh off the object's silhouette fitted the matches of a bend or
@@ -539,7 +587,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             candidates = fitting
         previous = None
         if candidates:
-            frame, kept = candidates[0]
+            frame, kept, _ = candidates[0]
             out[t] = frame
             report["frames_corrected"] += 1
             report["frames_carried"] += frame is not own[0]

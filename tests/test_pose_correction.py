@@ -11,10 +11,10 @@ import torch
 import trimesh
 
 from feedforward.model import MotionNetwork, NetworkConfig
-from feedforward.pose import (PoseCorrection, _best_in_window, _best_rotation as best_rotation, _correlations,
-                              _projector, _robust_cost, _robust_weights, _rodrigues, _smoothed_corrections,
-                              _smoothed_depths, correct_poses, fit_correction, fit_depth, tangent_frames,
-                              warped_templates)
+from feedforward.pose import (PoseCorrection, _axes, _best_in_window, _best_rotation as best_rotation,
+                              _correlation_parts, _correlations, _patch_norms, _projector, _robust_cost,
+                              _robust_weights, _rodrigues, _smoothed_corrections, _smoothed_depths, correct_poses,
+                              fit_correction, fit_depth, tangent_frames, warped_templates)
 from feedforward.predict import MotionPredictor
 from regularizers.arap import rotation_from_covariance
 from render.camera import default_camera
@@ -52,6 +52,49 @@ def test_numpy_projection_and_rotation_are_the_cameras_and_the_regularizers():
         assert np.linalg.det(rot) > 0
     np.testing.assert_allclose(best_rotation(points, points @ turn.T), turn, atol=1e-10)
     np.testing.assert_allclose(best_rotation(points, points[:1].repeat(50, 0)), np.eye(3), atol=1e-10)
+
+
+def test_rotation_vector_and_camera_axes_written_out():
+    """_rodrigues is the matrix exponential of the skew matrix (also for tiny and zero angles), and _axes' products
+    are the cross products with the camera's axes that the fit's Jacobian needs."""
+    from scipy.linalg import expm
+
+    def skew(w):
+        return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+
+    for w in ([0.3, -0.5, 0.2], [1e-7, 0.0, -2e-7], [0.0, 0.0, 0.0], [0.0, 3.0, 0.1]):
+        np.testing.assert_allclose(_rodrigues(np.array(w)), expm(skew(w)), rtol=0, atol=1e-12)
+    camera = default_camera(96, 64)
+    basis, crosses = _axes(camera)
+    np.testing.assert_array_equal(basis, np.stack(camera.basis()))
+    a = np.random.default_rng(0).normal(size=(20, 3))
+    np.testing.assert_allclose((a @ crosses).reshape(-1, 3, 3), np.cross(a[:, None], basis[None]), rtol=0, atol=1e-12)
+    assert _axes(default_camera(96, 64)) is _axes(camera)  # found once per camera
+
+
+def test_windows_divide_only_what_they_look_at():
+    """Matching on the correlations' numerator and denominator gives the peaks and scores of the correlations
+    themselves, whether the dot products lie pixel-major (as computed) or template-major, at windows clipped by
+    the box too; the textures gathered at some pixels are those of the whole image."""
+    gen = torch.Generator().manual_seed(1)
+    image = torch.rand(3, 30, 40, generator=gen)
+    templates = torch.randn(6, 3, 5, 5, generator=gen)
+    templates = templates - templates.mean((1, 2, 3), keepdim=True)
+    templates = templates / templates.flatten(1).norm(dim=1)[:, None, None, None]
+    box = (3, 37, 2, 27)
+    ncc = _correlations(templates, image, box)
+    dots, spread = _correlation_parts(templates, image, box)
+    assert dots.permute(1, 2, 0).is_contiguous()
+    np.testing.assert_array_equal(dots / spread, ncc)
+    centres = np.array([[10, 10], [3, 2], [36, 26], [20, 5], [0, 29], [25, 15]])  # corners and past them
+    for radius in (1, 4):
+        want = _best_in_window(ncc, box, centres, radius)
+        for parts in ((dots, spread), (dots.contiguous(), spread)):
+            got = _best_in_window(parts[0], box, centres, radius, parts[1])
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])
+    pixels = np.array([0, 39, 40 * 15 + 7, 30 * 40 - 1, 40 * 29])
+    np.testing.assert_allclose(_patch_norms(image, 7, pixels), _patch_norms(image, 7)[pixels], rtol=1e-6, atol=0)
 
 
 @pytest.mark.parametrize("loss", ["cauchy", "huber"])
