@@ -146,7 +146,7 @@ def _patch_norms(image: torch.Tensor, patch: int, pixels: np.ndarray | None = No
         offsets = torch.arange(patch)
         rows = torch.from_numpy(pixels // width)[None, :] + offsets[:, None]  # [patch, M]
         cols = torch.from_numpy(pixels % width)[None, :] + offsets[:, None]
-        p = padded[:, rows[:, None, :], cols[None, :, :]].reshape(-1, len(pixels))  # [3, ky, kx, M]
+        p = padded[:, rows[:, None, :], cols[None, :, :]].reshape(3 * patch * patch, len(pixels))  # [3, ky, kx, M]
     return (p - p.mean(0, keepdim=True)).norm(dim=0)
 
 

@@ -95,6 +95,7 @@ def test_windows_divide_only_what_they_look_at():
             np.testing.assert_array_equal(got[1], want[1])
     pixels = np.array([0, 39, 40 * 15 + 7, 30 * 40 - 1, 40 * 29])
     np.testing.assert_allclose(_patch_norms(image, 7, pixels), _patch_norms(image, 7)[pixels], rtol=1e-6, atol=0)
+    assert _patch_norms(image, 7, pixels[:0]).shape == (0,)
 
 
 @pytest.mark.parametrize("loss", ["cauchy", "huber"])
@@ -383,6 +384,13 @@ def test_correction_leaves_a_still_or_plain_video_alone():
     np.testing.assert_array_equal(out, static)
     # nothing to match on a plain surface: the network's frames stand
     v, f, _, gt, frames, cam = _turning_sphere([0, 10, 20], textured=False)
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    out, report = correct_poses(frames, v, f, static, cam)
+    assert report["frames_corrected"] == 0
+    np.testing.assert_array_equal(out, static)
+    # nor on a mesh of which frame 0 shows no vertex (it lies outside the view)
+    v, f, _, gt, frames, cam = _turning_sphere([0, 10, 20])
+    v = v + [5.0, 0.0, 0.0]
     static = np.repeat(v[None], len(gt), 0).astype(np.float32)
     out, report = correct_poses(frames, v, f, static, cam)
     assert report["frames_corrected"] == 0
