@@ -135,18 +135,15 @@ class PoseCorrection:
         return asdict(self)
 
 
-def _patch_norms(image: torch.Tensor, patch: int, pixels: np.ndarray | None = None) -> torch.Tensor:
-    """Norm of every pixel's zero-mean patch (zero-padded, over all its values): how textured it is.
-    [3, H, W] -> [H W]; with ``pixels`` (flat indices [M] into H W), only theirs -> [M]."""
-    if pixels is None:
-        p = F.unfold(image[None], patch, padding=patch // 2)[0]
-    else:  # the same columns as the unfolding's, gathered: [3 patch patch, M]
-        half, width = patch // 2, image.shape[2]
-        padded = F.pad(image, (half, half, half, half))
-        offsets = torch.arange(patch)
-        rows = torch.from_numpy(pixels // width)[None, :] + offsets[:, None]  # [patch, M]
-        cols = torch.from_numpy(pixels % width)[None, :] + offsets[:, None]
-        p = padded[:, rows[:, None, :], cols[None, :, :]].reshape(3 * patch * patch, len(pixels))  # [3, ky, kx, M]
+def _patch_norms(image: torch.Tensor, patch: int, pixels: np.ndarray) -> torch.Tensor:
+    """Norm of the zero-mean patch (zero-padded, over all its values) around each of ``pixels`` (flat indices [M]
+    into H W) of ``image`` [3, H, W]: how textured it is. -> [M]."""
+    half, width = patch // 2, image.shape[2]
+    padded = F.pad(image, (half, half, half, half))
+    offsets = torch.arange(patch)
+    rows = torch.from_numpy(pixels // width)[None, :] + offsets[:, None]  # [patch, M]
+    cols = torch.from_numpy(pixels % width)[None, :] + offsets[:, None]
+    p = padded[:, rows[:, None, :], cols[None, :, :]].reshape(3 * patch * patch, len(pixels))  # [3, ky, kx, M]
     return (p - p.mean(0, keepdim=True)).norm(dim=0)
 
 
@@ -188,11 +185,8 @@ def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: 
     cy = (torch.from_numpy(centres[:, 1])[:, None] + offsets).clamp(y0, y1 - 1) - y0
     n, bw = len(centres), x1 - x0
     at = (cy[:, :, None] * bw + cx[:, None, :]).view(-1)  # the windows' pixels in the box, [N side side]
-    if ncc.permute(1, 2, 0).is_contiguous():  # pixel-major in memory, as _correlation_parts gives it
-        flat, index = ncc.permute(1, 2, 0).reshape(-1), at.view(n, -1) * n + torch.arange(n)[:, None]
-    else:
-        flat, index = ncc.reshape(-1), at.view(n, -1) + torch.arange(n)[:, None] * ncc[0].numel()
-    window = flat.index_select(0, index.view(-1)).view(n, -1)
+    flat = ncc.permute(1, 2, 0).reshape(-1)  # pixel-major: a view of _correlation_parts' dot products, no copy
+    window = flat.index_select(0, (at.view(n, -1) * n + torch.arange(n)[:, None]).view(-1)).view(n, -1)
     if spread is not None:
         window = window / spread.view(-1).index_select(0, at).view(n, -1)
     score, k = window.max(1)
@@ -323,7 +317,6 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
     f = camera.focal_px
     offset = (centre - np.asarray(camera.position)) @ basis.T  # the centre in camera coordinates
     rel0 = points - centre
-    rows = np.arange(len(points))
 
     def project(rot, shift):
         a = rel0 @ rot.T
@@ -343,7 +336,7 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
         # rotation (left: d(uv)/d(omega) = a x d(uv)/d(world)), shift (across: right and up)
         jac[:, 0, :3] = g[:, None] * c[:, 0] - gx[:, None] * c[:, 2]
         jac[:, 1, :3] = gy[:, None] * c[:, 2] - g[:, None] * c[:, 1]
-        jac[rows, 0, 3], jac[rows, 1, 4] = g, -g
+        jac[:, 0, 3], jac[:, 1, 4] = g, -g
         w = _robust_weights(np.sqrt(r[:, 0] ** 2 + r[:, 1] ** 2), robust_px, loss)
         j2 = jac.reshape(-1, 5)
         wj = j2 * np.repeat(w, 2)[:, None]
@@ -496,8 +489,8 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     seen = facing & inside & (depth < nearest[cell] + 0.03)
     pix0 = np.floor(uv).astype(np.int64)
     flat0 = np.clip(pix0[:, 1], 0, h - 1) * w + np.clip(pix0[:, 0], 0, w - 1)
-    seen = np.nonzero(seen)[0]
-    chosen = seen[_patch_norms(video[0], c.patch, flat0[seen]).numpy() > c.min_texture]
+    shown = np.nonzero(seen)[0]
+    chosen = shown[_patch_norms(video[0], c.patch, flat0[shown]).numpy() > c.min_texture]
     if len(chosen) < c.min_matches:
         return out, report
     if len(chosen) > c.points:

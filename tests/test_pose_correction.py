@@ -94,7 +94,9 @@ def test_windows_divide_only_what_they_look_at():
             np.testing.assert_array_equal(got[0], want[0])
             np.testing.assert_array_equal(got[1], want[1])
     pixels = np.array([0, 39, 40 * 15 + 7, 30 * 40 - 1, 40 * 29])
-    np.testing.assert_allclose(_patch_norms(image, 7, pixels), _patch_norms(image, 7)[pixels], rtol=1e-6, atol=0)
+    unfolded = torch.nn.functional.unfold(image[None], 7, padding=3)[0]  # every pixel's patch, [3 7 7, H W]
+    whole = (unfolded - unfolded.mean(0, keepdim=True)).norm(dim=0)
+    np.testing.assert_allclose(_patch_norms(image, 7, pixels), whole[pixels], rtol=1e-6, atol=0)
     assert _patch_norms(image, 7, pixels[:0]).shape == (0,)
 
 
