@@ -178,6 +178,19 @@ def moment_features(frames: torch.Tensor, threshold: float = 0.05) -> torch.Tens
     return torch.cat([m, m - m[:, :1], log_ratio[..., None]], dim=-1)
 
 
+class Linear(nn.Linear):
+    """``nn.Linear`` (the same parameters and state-dict keys) whose inference on the CPU is a matrix product
+    followed by the bias added in place: the same numbers to the bit as the fused ``addmm`` that ``nn.Linear``
+    calls, and 1.2-1.3 times faster here on the decoder's (frame, vertex) rows (docs/network.md, "Speed of the fast
+    mode")."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() or x.device.type != "cpu" or self.bias is None or x.dim() < 2:
+            return super().forward(x)
+        out = torch.mm(x.reshape(-1, x.shape[-1]), self.weight.t())
+        return out.add_(self.bias).view(*x.shape[:-1], self.out_features)
+
+
 CPU_DECODE_TOKENS = 12288
 """At inference on the CPU, the decoder takes at most ``decode_chunk`` vertices at once and at most this many
 (vertex, frame) queries: 1024 vertices of a 12-frame clip. Chunks whose activations stay in the cache decode 1.3-1.5
@@ -247,9 +260,9 @@ class CrossDecoder(nn.Module):
         super().__init__()
         self.heads = heads
         self.norm_q, self.norm_ctx = nn.LayerNorm(width), nn.LayerNorm(width)
-        self.q, self.k, self.v = (nn.Linear(width, width) for _ in range(3))
+        self.q, self.k, self.v = (Linear(width, width) for _ in range(3))
         self.q_norm, self.k_norm = nn.RMSNorm(width // heads), nn.RMSNorm(width // heads)
-        self.out = nn.Linear(width, width)
+        self.out = Linear(width, width)
 
     def forward(self, queries: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         """queries [B, V, d] (shared by all frames) or [B, T, V, d] (per frame)."""
@@ -283,8 +296,8 @@ class CrossDecoder(nn.Module):
         projected = torch.einsum("btkhe,dhe->bthkd", values, self.out.weight.view(d, h, dh))  # [B, T, h, K, d]
         scores = torch.matmul(q, blocks)  # [B, T, V, h K]
         weights = scores.view(-1, k).softmax(-1).view(b * t, v, h * k)  # (softmax is 3 times faster in 2-D)
-        out = (base + self.out.bias).expand(b, t, v, d).reshape(b * t, v, d)
-        return torch.baddbmm(out, weights, projected.reshape(b * t, h * k, d)).view(b, t, v, d)
+        out = (base + self.out.bias).expand(b, t, v, d).contiguous().view(b * t, v, d)  # its own memory: added to in place
+        return out.baddbmm_(weights, projected.reshape(b * t, h * k, d)).view(b, t, v, d)
 
 
 class ShapeEncoder(nn.Module):
@@ -348,10 +361,10 @@ class MotionNetwork(nn.Module):
         self.global_blocks = nn.ModuleList(Block(d, config.heads) for _ in range(config.blocks // 2))
         self.frame_blocks = nn.ModuleList(Block(d, config.heads) for _ in range(config.blocks - config.blocks // 2))
         self.decoder = CrossDecoder(d, config.heads)
-        self.pixel_proj = nn.Linear(d, d) if config.pixel_aligned else None
+        self.pixel_proj = Linear(d, d) if config.pixel_aligned else None
         samples = (2 * config.frame_pixels + 1) ** 2
-        self.frame_pixel_proj = nn.Linear(6 * samples, d) if config.frame_pixels > 0 else None
-        self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))
+        self.frame_pixel_proj = Linear(6 * samples, d) if config.frame_pixels > 0 else None
+        self.head = nn.Sequential(nn.LayerNorm(d), Linear(d, d), nn.GELU(), Linear(d, 3))
         if config.predict_offsets:
             nn.init.zeros_(self.head[-1].weight)
             nn.init.zeros_(self.head[-1].bias)
@@ -430,11 +443,18 @@ class MotionNetwork(nn.Module):
     # --- decoding --------------------------------------------------------------------------------
     def decode(self, motion: torch.Tensor, fmap0: torch.Tensor, vertices: torch.Tensor, normals: torch.Tensor,
                colors: torch.Tensor, uv: torch.Tensor | None = None, frames: torch.Tensor | None = None,
-               pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-        """Positions of query vertices in every frame.
+               pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None, first: int = 0) -> torch.Tensor:
+        """Positions of query vertices in every frame from ``first`` on (inference skips the reference frame 0,
+        whose positions are the rest pose).
 
         Shape: motion [B, T, K, d]; vertices/normals/colors [B, V, 3] (rest pose); uv [B, V, 2] projections
-        into frame 0 in [-1, 1] (x right, y down) or None; pose from ``encode`` -> [B, T, V, 3]."""
+        into frame 0 in [-1, 1] (x right, y down) or None; pose from ``encode`` -> [B, T - first, V, 3]."""
+        if first:
+            if first >= motion.shape[1]:
+                return vertices.new_zeros(vertices.shape[0], 0, *vertices.shape[1:])
+            motion = motion[:, first:]
+            if pose is not None:
+                pose = (pose[0][:, first:], pose[1][:, first:], pose[2])
         out = []
         chunk = self.config.decode_chunk
         if vertices.device.type == "cpu" and not torch.is_grad_enabled():  # inference: within CPU_DECODE_TOKENS
@@ -446,7 +466,7 @@ class MotionNetwork(nn.Module):
                 sampled = F.grid_sample(fmap0, uv[:, sl, None].to(fmap0.dtype), align_corners=False)  # [B, d, v, 1]
                 q = q + self.pixel_proj(sampled[..., 0].transpose(1, 2))
             if self.frame_pixel_proj is not None and uv is not None and frames is not None:
-                q = q[:, None] + self.frame_pixel_proj(self._frame_pixels(frames, uv[:, sl]))  # [B, T, v, d]
+                q = q[:, None] + self.frame_pixel_proj(self._frame_pixels(frames, uv[:, sl], first))  # [B, T, v, d]
             delta = self.head(self.decoder(q, motion))  # [B, T, v, 3]
             if not self.config.predict_offsets:
                 out.append(delta)
@@ -459,9 +479,9 @@ class MotionNetwork(nn.Module):
                 out.append(moved + (centre[:, None] + trans)[:, :, None])
         return torch.cat(out, dim=2)
 
-    def _frame_pixels(self, frames: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-        """Colours around each query's frame-0 projection in every frame, and their change from frame 0.
-        Shape: frames [B, T, 3, H, W], uv [B, v, 2] -> [B, T, v, 6 S]."""
+    def _frame_pixels(self, frames: torch.Tensor, uv: torch.Tensor, first: int = 0) -> torch.Tensor:
+        """Colours around each query's frame-0 projection in every frame from ``first`` on, and their change from
+        frame 0. Shape: frames [B, T, 3, H, W], uv [B, v, 2] -> [B, T - first, v, 6 S]."""
         b, t = frames.shape[:2]
         r, size = self.config.frame_pixels, self.config.image_size
         steps = torch.arange(-r, r + 1, device=uv.device, dtype=uv.dtype) * (2 * self.config.frame_pixel_spacing / size)
@@ -470,13 +490,14 @@ class MotionNetwork(nn.Module):
         grid = grid[:, None].expand(b, t, *grid.shape[1:]).flatten(0, 1)
         colours = F.grid_sample(frames.flatten(0, 1), grid.to(frames.dtype), align_corners=False)  # [B*T, 3, v, S]
         colours = colours.view(b, t, 3, grid.shape[1], -1).permute(0, 1, 3, 2, 4).flatten(-2)  # [B, T, v, 3S]
-        return torch.cat([colours, colours - colours[:, :1]], dim=-1)
+        return torch.cat([colours[:, first:], colours[:, first:] - colours[:, :1]], dim=-1)
 
     def forward(self, video, points, point_normals, point_colors, vertices, normals, colors, uv=None,
-                return_pose: bool = False):
-        """Positions [B, T, V, 3]; with ``return_pose`` also ``encode``'s pose (None without global motion)."""
+                return_pose: bool = False, first: int = 0):
+        """Positions [B, T - first, V, 3] (``decode``'s ``first``); with ``return_pose`` also ``encode``'s pose (None
+        without global motion; all T frames)."""
         motion, fmap0, frames, pose = self.encode(video, points, point_normals, point_colors)
-        positions = self.decode(motion, fmap0, vertices, normals, colors, uv, frames, pose)
+        positions = self.decode(motion, fmap0, vertices, normals, colors, uv, frames, pose, first)
         return (positions, pose) if return_pose else positions
 
     def num_parameters(self) -> int:

@@ -174,15 +174,18 @@ def _correlations(templates: torch.Tensor, image: torch.Tensor, box: tuple[int, 
 
 
 def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: np.ndarray, radius: int,
-                    spread: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """For each template, the pixel within ``radius`` of its centre (column, row; clipped to ``box``) where
-    :func:`_correlations`'s ``ncc`` peaks, and the peak (with ``spread``, ``ncc`` and ``spread`` are
-    :func:`_correlation_parts`'s). -> (pixels [N, 2], ncc [N])."""
+                    spread: torch.Tensor | None = None,
+                    bounds: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For each template, the pixel within ``radius`` of its centre (column, row; clipped to ``bounds``, default
+    ``box``, the part of the image that ``ncc`` covers) where :func:`_correlations`'s ``ncc`` peaks, and the peak
+    (with ``spread``, ``ncc`` and ``spread`` are :func:`_correlation_parts`'s). The clipped windows must lie in
+    ``box``. -> (pixels [N, 2], ncc [N])."""
     x0, x1, y0, y1 = box
+    b0, b1, c0, c1 = bounds or box
     side = 2 * radius + 1
     offsets = torch.arange(-radius, radius + 1)
-    cx = (torch.from_numpy(centres[:, 0])[:, None] + offsets).clamp(x0, x1 - 1) - x0  # [N, side]
-    cy = (torch.from_numpy(centres[:, 1])[:, None] + offsets).clamp(y0, y1 - 1) - y0
+    cx = (torch.from_numpy(centres[:, 0])[:, None] + offsets).clamp(b0, b1 - 1) - x0  # [N, side]
+    cy = (torch.from_numpy(centres[:, 1])[:, None] + offsets).clamp(c0, c1 - 1) - y0
     n, bw = len(centres), x1 - x0
     at = (cy[:, :, None] * bw + cx[:, None, :]).view(-1)  # the windows' pixels in the box, [N side side]
     flat = ncc.permute(1, 2, 0).reshape(-1)  # pixel-major: a view of _correlation_parts' dot products, no copy
@@ -192,6 +195,48 @@ def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: 
     score, k = window.max(1)
     pixels = torch.stack([cx.gather(1, (k % side)[:, None])[:, 0] + x0, cy.gather(1, (k // side)[:, None])[:, 0] + y0], -1)
     return pixels.numpy(), score.numpy()
+
+
+_SLACK = 3
+"""Pixels added on each side of the box that the correlations cover, so that the later rounds' windows (the
+projections moved by the fits) rarely leave it: with 3, 5 of 504 frames of the second held-out set needed more."""
+
+
+class _Search:
+    """The correlations of a frame's templates, computed over as little of the frame as the searches need.
+
+    The windows are clipped to ``bounds`` (the box they may reach). The correlations cover first only the box of the
+    windows around ``centres`` [N, 2] and :data:`_SLACK` pixels more, and grow (within ``bounds``) when a window
+    leaves them, at a later round's moved projections: the peaks are those of correlations over all of ``bounds``
+    (with a third of the area on the rendered held-out clip, the same output to the bit)."""
+
+    def __init__(self, templates: torch.Tensor, image: torch.Tensor, bounds: tuple[int, int, int, int],
+                 centres: np.ndarray, radius: int):
+        self.templates, self.image, self.bounds, self.radius = templates, image, bounds, radius
+        self.box = self.parts = None
+        self._cover(centres)
+
+    def _cover(self, centres: np.ndarray) -> None:
+        """Correlations over a box that holds the (clipped) windows around ``centres``."""
+        b0, b1, c0, c1 = self.bounds
+        r = self.radius
+        first, last = (b0, c0), (b1 - 1, c1 - 1)
+        lo, hi = centres.min(0) - r, centres.max(0) + r
+        box = self.box
+        if box is not None:
+            a, z = np.clip(lo, first, last), np.clip(hi, first, last)
+            if a[0] >= box[0] and z[0] < box[1] and a[1] >= box[2] and z[1] < box[3]:
+                return
+        lo, hi = np.clip(lo - _SLACK, first, last), np.clip(hi + _SLACK, first, last)
+        if box is not None:
+            lo, hi = np.minimum(lo, (box[0], box[2])), np.maximum(hi, (box[1] - 1, box[3] - 1))
+        self.box = (int(lo[0]), int(hi[0]) + 1, int(lo[1]), int(hi[1]) + 1)
+        self.parts = _correlation_parts(self.templates, self.image, self.box)
+
+    def best(self, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`_best_in_window` of the templates at ``centres`` [N, 2] (pixels, column and row)."""
+        self._cover(centres)
+        return _best_in_window(self.parts[0], self.box, centres, self.radius, self.parts[1], self.bounds)
 
 
 def _skew(a: np.ndarray) -> np.ndarray:
@@ -502,21 +547,21 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     pos = np.asarray(cam.position)
     project = _projector(cam)
 
-    def matches(frame, ncc_map, box):
+    def matches(frame, search):
         """The points as ``frame`` [V, 3] places them, their projections, their matches (the centre of the
         best pixel near the projection) and which matches count."""
         q = frame[chosen]
         still = ((rest_normals @ _best_rotation(points, q).T) * (pos - q)).sum(1) > 0  # still facing the camera
         proj = project(q)
-        px, ncc = _best_in_window(ncc_map[0], box, np.floor(proj).astype(np.int64), c.radius, ncc_map[1])
+        px, ncc = search.best(np.floor(proj).astype(np.int64))
         return q, proj, px + 0.5, still & (ncc > c.min_ncc)
 
-    def fit_rounds(frame, ncc_map, box):
+    def fit_rounds(frame, search):
         """Match-and-fit rounds from ``frame``, each kept only where it lowers the cost by ``min_gain``.
         -> (frame, the match counts of the fits kept, the frame's matches when the last round found them)."""
         kept = []
         for _ in range(c.rounds):
-            found = matches(frame, ncc_map, box)
+            found = matches(frame, search)
             q, _, target, ok = found
             if ok.sum() < c.min_matches:
                 break
@@ -530,11 +575,11 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             found = None
         return frame, kept, found
 
-    def unsupported(rounds, ncc_map, box):
+    def unsupported(rounds, search):
         """Mean squared distance of the points from their matches in the frame of :func:`fit_rounds`'s
         ``rounds``, each capped at ``support_px`` (a point without a match counts as capped): lower is a pose that
         more points support."""
-        _, proj, target, ok = rounds[2] if rounds[2] is not None else matches(rounds[0], ncc_map, box)
+        _, proj, target, ok = rounds[2] if rounds[2] is not None else matches(rounds[0], search)
         d2 = np.minimum(((proj - target) ** 2).sum(1), c.support_px ** 2)
         return float(np.where(ok, d2, c.support_px ** 2).mean())
 
@@ -556,20 +601,21 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         if c.carry and previous is not None:
             centroid = net.mean(0)
             starts.append((net - centroid) @ previous[0].T + centroid + previous[1])
-        # the correlations once per frame, over the box the search windows can reach from either start, with
-        # the patches warped by the latest estimate (the carried one when there is one)
+        # the searches are clipped to the box the windows can reach from either start, with a margin of a second
+        # radius for the later rounds' moves; the correlations (with the patches warped by the latest estimate,
+        # the carried one when there is one) cover first the first round's windows, all of the box once needed
         reach = np.concatenate([project(f[chosen]) for f in starts])
         margin = 2 * c.radius
         box = (int(np.clip(np.floor(reach[:, 0].min()) - margin, 0, w - 1)), int(np.clip(np.ceil(reach[:, 0].max()) + margin, 1, w)),
                int(np.clip(np.floor(reach[:, 1].min()) - margin, 0, h - 1)), int(np.clip(np.ceil(reach[:, 1].max()) + margin, 1, h)))
         templates = fixed if fixed is not None else warped_templates(video[0], cam, points, tangents,
                                                                       starts[-1][chosen], c.patch)
-        ncc_map = _correlation_parts(templates, video[t], box)
-        own = fit_rounds(net, ncc_map, box)
+        search = _Search(templates, video[t], box, np.floor(reach).astype(np.int64), c.radius)
+        own = fit_rounds(net, search)
         candidates = [own] if own[1] else []  # (frame, kept fits), the preferred one first
         if len(starts) > 1:
-            carried = fit_rounds(starts[1], ncc_map, box)
-            if unsupported(carried, ncc_map, box) < (1 - c.min_gain) * unsupported(own, ncc_map, box):
+            carried = fit_rounds(starts[1], search)
+            if unsupported(carried, search) < (1 - c.min_gain) * unsupported(own, search):
                 candidates.insert(0, carried)
         if candidates and check:
             # a rigid correction that moves the mesh off the object's silhouette fitted the matches of a bend or
@@ -588,7 +634,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             previous = corrections[t] = (_best_rotation(net, frame), frame.mean(0) - net.mean(0))
         if c.depth and candidates:  # the scale of the matches of the corrected frame: its depth
             frame = out[t].astype(np.float64)
-            q, _, target, ok = matches(frame, ncc_map, box)
+            q, _, target, ok = matches(frame, search)
             if ok.sum() >= c.min_matches:
                 centre = frame.mean(0)
                 alpha, before, after = fit_depth(q[ok], target[ok], centre, cam, robust_px=c.robust_px, loss=c.loss)

@@ -147,16 +147,18 @@ class MotionPredictor:
         video = torch.as_tensor(np.asarray(frames, np.float32)).permute(0, 3, 1, 2)
         out = np.full((len(frames),) + vertices.shape, -0.0, np.float32)  # -0.0 + x is x, bit for bit
         total = np.zeros(len(frames), np.float32)
+        total[0] = 1.0
         plan = window_plan(len(frames), self.window, self.window_stride)
         windows = list(zip(plan, window_weights(plan)))
         for ids, w in (track(windows, len(windows), "predicting") if track else windows):
+            # every window starts with frame 0, the reference mesh (the output contract): not decoded
             pred = self.model(video[ids][None].to(self.device), t(pts), t(pn), t(pc), t(vertices), t(vn), t(colors),
-                              uv[None].to(self.device))[0]
-            w = w.astype(np.float32)
-            out[ids] += w[:, None, None] * pred.cpu().numpy()
-            total[ids] += w
+                              uv[None].to(self.device), first=1)[0]
+            w = w[1:].astype(np.float32)
+            out[ids[1:]] += w[:, None, None] * pred.cpu().numpy()
+            total[ids[1:]] += w
         out /= total[:, None, None]
-        out[0] = vertices  # frame 0 is the reference mesh (the output contract)
+        out[0] = vertices
         self.pose_report = None
         if self.pose_correction is not None:
             out, self.pose_report = correct_poses(frames if pose_frames is None else pose_frames, vertices, faces,

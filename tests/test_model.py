@@ -128,15 +128,16 @@ def test_the_decoders_inference_path_is_its_training_path(per_frame):
     for p in decoder.parameters():
         p.data.normal_(0, 0.4)  # away from the initial norm weights of 1 and biases of 0
     g = torch.Generator().manual_seed(1)
-    queries = torch.randn(*((2, 5, 37, 32) if per_frame else (2, 37, 32)), generator=g)
-    motion = torch.randn(2, 5, 8, 32, generator=g)
-    trained = decoder(queries, motion)
-    assert trained.requires_grad
-    with torch.no_grad():
-        inferred = decoder(queries, motion)
-    assert inferred.shape == (2, 5, 37, 32)
-    torch.testing.assert_close(inferred, trained.detach(), atol=2e-5, rtol=1e-5)
-    assert (inferred - trained.detach()).abs().max() > 0  # it did take the other path
+    for batch in (2, 1):  # (one clip: the shared queries' expansion over the frames is a view there)
+        queries = torch.randn(*((batch, 5, 37, 32) if per_frame else (batch, 37, 32)), generator=g)
+        motion = torch.randn(batch, 5, 8, 32, generator=g)
+        trained = decoder(queries, motion)
+        assert trained.requires_grad
+        with torch.no_grad():
+            inferred = decoder(queries, motion)
+        assert inferred.shape == (batch, 5, 37, 32)
+        torch.testing.assert_close(inferred, trained.detach(), atol=2e-5, rtol=1e-5)
+        assert (inferred - trained.detach()).abs().max() > 0  # it did take the other path
 
 
 def test_decoding_in_small_chunks_on_the_cpu_gives_the_same_positions(monkeypatch):
@@ -155,6 +156,41 @@ def test_decoding_in_small_chunks_on_the_cpu_gives_the_same_positions(monkeypatc
     assert len(calls) == 1 + 11  # the shape encoder's samples, then 700 vertices in chunks of 64
     torch.testing.assert_close(chunked, whole, atol=0, rtol=0)
     assert not torch.equal(whole, inputs[4][:, None].expand_as(whole))
+
+
+def test_decoding_from_frame_1_gives_the_later_frames_of_a_whole_decoding():
+    """Inference skips the reference frame 0 (its positions are the rest pose): the later frames are those of a
+    decoding of every frame, to the bit; a clip of frame 0 alone decodes to no frames."""
+    model = MotionNetwork(TINY).eval()
+    for p in model.head.parameters():
+        p.data.normal_(0, 0.2)
+    inputs = _inputs(2, 5, 300)
+    with torch.no_grad():
+        whole = model(*inputs)
+        later = model(*inputs, first=1)
+        assert model(*_inputs(1, 1, 300), first=1).shape == (1, 0, 300, 3)
+    torch.testing.assert_close(later, whole[:, 1:], atol=0, rtol=0)
+    assert not torch.equal(whole[:, 1:], inputs[4][:, None].expand_as(whole[:, 1:]))
+
+
+def test_the_inference_linear_is_torchs_linear():
+    """The decoder's ``Linear`` (a product, then the bias added in place, without gradients on the CPU) gives
+    ``nn.Linear``'s numbers, with gradients its own path, and keeps ``nn.Linear``'s state-dict keys."""
+    from feedforward.model import Linear
+
+    torch.manual_seed(0)
+    fast = Linear(150, 32)
+    plain = torch.nn.Linear(150, 32)
+    plain.load_state_dict(fast.state_dict())
+    x = torch.randn(2, 7, 41, 150)
+    with torch.no_grad():
+        torch.testing.assert_close(fast(x), plain(x), atol=1e-6, rtol=1e-6)
+        assert fast(x).shape == (2, 7, 41, 32)
+        torch.testing.assert_close(fast(x[0, 0, 0]), plain(x[0, 0, 0]), atol=1e-6, rtol=1e-6)  # one row
+    y = fast(x)
+    assert y.requires_grad
+    y.sum().backward()
+    torch.testing.assert_close(fast.weight.grad, x.reshape(-1, 150).sum(0).expand(32, 150), rtol=1e-4, atol=1e-4)
 
 
 def test_window_plan_covers_every_frame_once_after_frame_0():
@@ -195,8 +231,8 @@ class _FrameLocal(torch.nn.Module):
         super().__init__()
         self.config = config
 
-    def forward(self, video, points, pn, pc, vertices, normals, colors, uv):
-        lift = video.mean(dim=(2, 3, 4))  # [B, T]
+    def forward(self, video, points, pn, pc, vertices, normals, colors, uv, first=0):
+        lift = video.mean(dim=(2, 3, 4))[:, first:]  # [B, T - first]
         return vertices[:, None] + lift[:, :, None, None] * torch.tensor([0.0, 1.0, 0.0])
 
 
@@ -226,9 +262,9 @@ class _WindowBias(_FrameLocal):
     """A stand-in whose answer depends on the window: every frame is lifted by the window's first later frame
     number (so a seam between windows is a jump unless the windows are blended)."""
 
-    def forward(self, video, points, pn, pc, vertices, normals, colors, uv):
-        first = video[:, 1].mean() if video.shape[1] > 1 else video.new_zeros(())
-        return vertices[:, None] + (first + torch.zeros(video.shape[1]))[None, :, None, None] * torch.tensor([0.0, 1.0, 0.0])
+    def forward(self, video, points, pn, pc, vertices, normals, colors, uv, first=0):
+        lift = video[:, 1].mean() if video.shape[1] > 1 else video.new_zeros(())
+        return vertices[:, None] + (lift + torch.zeros(video.shape[1] - first))[None, :, None, None] * torch.tensor([0.0, 1.0, 0.0])
 
 
 def test_overlapping_windows_blend_across_the_seam():
@@ -261,8 +297,8 @@ def test_tiled_windows_give_each_windows_output_bit_for_bit():
     import trimesh
 
     class Signed(_FrameLocal):
-        def forward(self, video, *rest):
-            out = super().forward(video, *rest)
+        def forward(self, video, *rest, first=0):
+            out = super().forward(video, *rest, first=first)
             return torch.where(out > 0, out, torch.full_like(out, -0.0))  # some exact negative zeros
 
     s = trimesh.creation.icosphere(1, radius=0.4)
@@ -282,8 +318,8 @@ def test_tiled_windows_give_each_windows_output_bit_for_bit():
 class _NormalPush(_FrameLocal):
     """A stand-in network that pushes every vertex along its normal (by the frame's brightness)."""
 
-    def forward(self, video, points, pn, pc, vertices, normals, colors, uv):
-        lift = video.mean(dim=(2, 3, 4))  # [B, T]
+    def forward(self, video, points, pn, pc, vertices, normals, colors, uv, first=0):
+        lift = video.mean(dim=(2, 3, 4))[:, first:]  # [B, T - first]
         return vertices[:, None] + lift[:, :, None, None] * normals[:, None]
 
 

@@ -11,7 +11,7 @@ import torch
 import trimesh
 
 from feedforward.model import MotionNetwork, NetworkConfig
-from feedforward.pose import (PoseCorrection, _axes, _best_in_window, _best_rotation as best_rotation,
+from feedforward.pose import (PoseCorrection, _Search, _axes, _best_in_window, _best_rotation as best_rotation,
                               _correlation_parts, _correlations, _patch_norms, _projector, _robust_cost,
                               _robust_weights, _rodrigues, _smoothed_corrections, _smoothed_depths, correct_poses,
                               fit_correction, fit_depth, tangent_frames, warped_templates)
@@ -93,6 +93,18 @@ def test_windows_divide_only_what_they_look_at():
             got = _best_in_window(parts[0], box, centres, radius, parts[1])
             np.testing.assert_array_equal(got[0], want[0])
             np.testing.assert_array_equal(got[1], want[1])
+    # the search covers first only its windows' box (and a slack), grows where later windows leave it, and finds
+    # the peaks of the correlations over all of its bounds, windows clipped to those bounds
+    for radius in (1, 4):
+        search = _Search(templates, image, box, centres[:1] + np.arange(6)[:, None], radius)
+        first = search.box
+        assert first[1] - first[0] < box[1] - box[0] and first[3] - first[2] < box[3] - box[2]
+        for moved in (centres[:1] + np.arange(6)[:, None], centres, centres + 1):
+            got = search.best(moved)
+            want = _best_in_window(ncc, box, moved, radius)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_allclose(got[1], want[1], rtol=1e-6)
+        assert search.box != first
     pixels = np.array([0, 39, 40 * 15 + 7, 30 * 40 - 1, 40 * 29])
     unfolded = torch.nn.functional.unfold(image[None], 7, padding=3)[0]  # every pixel's patch, [3 7 7, H W]
     whole = (unfolded - unfolded.mean(0, keepdim=True)).norm(dim=0)
