@@ -159,9 +159,13 @@ def _correlation_parts(templates: torch.Tensor, image: torch.Tensor,
     # channels last (the dot products pixel-major, [y, x, N] in memory): the same numbers, about 10% faster here
     dots = F.conv2d(region.contiguous(memory_format=torch.channels_last),
                     templates.contiguous(memory_format=torch.channels_last))[0]
-    ones = torch.ones(1, 3, patch, patch, dtype=image.dtype)
-    total, squares = F.conv2d(region, ones)[0, 0], F.conv2d(region * region, ones)[0, 0]
-    spread = (squares - total * total / (3 * patch * patch)).clamp_min(0).sqrt()
+    # the patches' sums and sums of squares as running sums along rows, then columns, in float64 (the variance is a
+    # difference of the two: float32 would lose most of a plain patch's digits); 5-10 times faster here than two
+    # convolutions with one filter of ones
+    values = region[0].double()
+    sums = torch.stack([values.sum(0), (values * values).sum(0)])  # [2, y1 - y0 + patch - 1, x1 - x0 + patch - 1]
+    total, squares = sums.unfold(2, patch, 1).sum(-1).unfold(1, patch, 1).sum(-1)
+    spread = (squares - total * total / (3 * patch * patch)).clamp_min(0).sqrt().to(image.dtype)
     return dots, spread.clamp_min(1e-6)
 
 
@@ -182,19 +186,17 @@ def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: 
     ``box``. -> (pixels [N, 2], ncc [N])."""
     x0, x1, y0, y1 = box
     b0, b1, c0, c1 = bounds or box
-    side = 2 * radius + 1
-    offsets = torch.arange(-radius, radius + 1)
-    cx = (torch.from_numpy(centres[:, 0])[:, None] + offsets).clamp(b0, b1 - 1) - x0  # [N, side]
-    cy = (torch.from_numpy(centres[:, 1])[:, None] + offsets).clamp(c0, c1 - 1) - y0
-    n, bw = len(centres), x1 - x0
-    at = (cy[:, :, None] * bw + cx[:, None, :]).view(-1)  # the windows' pixels in the box, [N side side]
-    flat = ncc.permute(1, 2, 0).reshape(-1)  # pixel-major: a view of _correlation_parts' dot products, no copy
-    window = flat.index_select(0, (at.view(n, -1) * n + torch.arange(n)[:, None]).view(-1)).view(n, -1)
+    offsets = np.arange(-radius, radius + 1)
+    cx = np.clip(centres[:, :1] + offsets, b0, b1 - 1) - x0  # [N, side], in numpy: 1.3-2 times faster than torch here
+    cy = np.clip(centres[:, 1:] + offsets, c0, c1 - 1) - y0
+    n, side, rows = len(centres), 2 * radius + 1, np.arange(len(centres))
+    at = ((cy * (x1 - x0))[:, :, None] + cx[:, None, :]).reshape(n, -1)  # the windows' pixels in the box, [N, side side]
+    flat = ncc.permute(1, 2, 0).numpy().reshape(-1)  # pixel-major: a view of _correlation_parts' dot products
+    window = np.take(flat, at * n + rows[:, None])
     if spread is not None:
-        window = window / spread.view(-1).index_select(0, at).view(n, -1)
-    score, k = window.max(1)
-    pixels = torch.stack([cx.gather(1, (k % side)[:, None])[:, 0] + x0, cy.gather(1, (k // side)[:, None])[:, 0] + y0], -1)
-    return pixels.numpy(), score.numpy()
+        window /= np.take(spread.numpy().reshape(-1), at)
+    k = window.argmax(1)
+    return np.stack([cx[rows, k % side] + x0, cy[rows, k // side] + y0], -1), window[rows, k]
 
 
 _SLACK = 3

@@ -18,7 +18,7 @@ from render.io.mesh import Mesh, Normalization
 from .checkpoint import load_model
 from .model import MotionNetwork, check_windows
 from .pose import PoseCorrection, correct_poses
-from .surface import interpolate, sample_surface
+from .surface import decoding_split, interpolate, sample_surface
 
 _CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 SHADED_CHECKPOINT = _CHECKPOINTS / "motion_shaded.safetensors"
@@ -38,6 +38,10 @@ error on the benchmark's held-out procedural clips; with :data:`DEFAULT_POSE_COR
 default since 2026-12-20 (docs/network.md, "The default since 2026-12-20")."""
 SHIPPED_CHECKPOINT = RIGID_CHECKPOINT
 """The default checkpoint of the predictor, the ``refine`` command and the benchmark."""
+DEFAULT_INTERPOLATE: int | None = 3
+"""The predictor's default :attr:`MotionPredictor.interpolate`."""
+INTERPOLATE_MIN_VERTICES = 2000
+"""Meshes with fewer vertices are decoded whole (their one-rings span much of the surface, and they decode fast)."""
 DEFAULT_POSE_CORRECTION = PoseCorrection()
 """The pose correction that :meth:`MotionPredictor.from_checkpoint`, the ``refine`` command and the benchmark
 run after the network unless told otherwise."""
@@ -87,12 +91,18 @@ class MotionPredictor:
     window, so a shared frame is predicted at two temporal positions; the cross-fade blends the two."""
 
     def __init__(self, model: MotionNetwork, device: str = "cpu", seed: int = 0, window: int | None = None,
-                 window_stride: int | None = None, pose_correction: PoseCorrection | None = None):
+                 window_stride: int | None = None, pose_correction: PoseCorrection | None = None,
+                 interpolate: int | None = DEFAULT_INTERPOLATE):
         self.model = model.to(device).eval()
+        self.interpolate = interpolate
+        """Vertices with at least this many decoded neighbours may be interpolated from them instead of decoded
+        (:func:`feedforward.surface.decoding_split`; about half of them with 3); None: every vertex decoded."""
         self.pose_correction = pose_correction
         """None, or the settings of the correction of each frame's rigid motion after the network
         (:mod:`feedforward.pose`); its last report is ``pose_report``."""
         self.pose_report: dict | None = None
+        self.decode_report: dict | None = None
+        """The last call's vertex count and how many of them the network decoded (the others interpolated)."""
         self.device = device
         self.seed = seed
         self.window = model.config.window if window is None else window
@@ -104,11 +114,13 @@ class MotionPredictor:
     @classmethod
     def from_checkpoint(cls, path: str | Path = SHIPPED_CHECKPOINT, device: str = "cpu", window: int | None = None,
                         window_stride: int | None = None,
-                        pose_correction: PoseCorrection | None = DEFAULT_POSE_CORRECTION) -> "MotionPredictor":
+                        pose_correction: PoseCorrection | None = DEFAULT_POSE_CORRECTION,
+                        interpolate: int | None = DEFAULT_INTERPOLATE) -> "MotionPredictor":
         """The network of a checkpoint (default the shipped one) followed by ``pose_correction`` (None: the
         network alone)."""
         model, _ = load_model(path, device)
-        return cls(model, device, window=window, window_stride=window_stride, pose_correction=pose_correction)
+        return cls(model, device, window=window, window_stride=window_stride, pose_correction=pose_correction,
+                   interpolate=interpolate)
 
     @torch.no_grad()
     def predict_normalized(self, frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
@@ -142,22 +154,28 @@ class MotionPredictor:
         pn /= np.maximum(np.linalg.norm(pn, axis=1, keepdims=True), 1e-8)
         pc = interpolate(np.asarray(colors)[None], faces, face_ids, bary)[0]
         t = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)[None]
-        uv, _ = camera.project(torch.as_tensor(vertices, dtype=torch.float32))
+        split = decoding_split(faces, vertices, self.interpolate if len(vertices) >= INTERPOLATE_MIN_VERTICES else None,
+                               normals=vn)
+        ids = split.decoded
+        self.decode_report = {"vertices": int(len(vertices)), "decoded": int(len(ids))}
+        uv, _ = camera.project(torch.as_tensor(vertices[ids], dtype=torch.float32))
         uv = torch.stack([uv[:, 0] / camera.width * 2 - 1, uv[:, 1] / camera.height * 2 - 1], dim=-1)
         video = torch.as_tensor(np.asarray(frames, np.float32)).permute(0, 3, 1, 2)
-        out = np.full((len(frames),) + vertices.shape, -0.0, np.float32)  # -0.0 + x is x, bit for bit
+        decoded = (t(vertices[ids]), t(vn[ids]), t(np.asarray(colors)[ids]))
+        out = np.full((len(frames), len(ids), 3), -0.0, np.float32)  # -0.0 + x is x, bit for bit
         total = np.zeros(len(frames), np.float32)
         total[0] = 1.0
         plan = window_plan(len(frames), self.window, self.window_stride)
         windows = list(zip(plan, window_weights(plan)))
-        for ids, w in (track(windows, len(windows), "predicting") if track else windows):
+        for frame_ids, w in (track(windows, len(windows), "predicting") if track else windows):
             # every window starts with frame 0, the reference mesh (the output contract): not decoded
-            pred = self.model(video[ids][None].to(self.device), t(pts), t(pn), t(pc), t(vertices), t(vn), t(colors),
+            pred = self.model(video[frame_ids][None].to(self.device), t(pts), t(pn), t(pc), *decoded,
                               uv[None].to(self.device), first=1)[0]
             w = w[1:].astype(np.float32)
-            out[ids[1:]] += w[:, None, None] * pred.cpu().numpy()
-            total[ids[1:]] += w
+            out[frame_ids[1:]] += w[:, None, None] * pred.cpu().numpy()
+            total[frame_ids[1:]] += w
         out /= total[:, None, None]
+        out = split.expand(out, vertices)
         out[0] = vertices
         self.pose_report = None
         if self.pose_correction is not None:

@@ -440,6 +440,7 @@ def _run(methods, out, size, samples, assets_dir, quick, overwrite, quiet, only,
         summary |= {"checkpoint": record} if record else {}
         correction = _PREDICTORS["raw"].pose_correction  # the settings of the predictor that ran
         summary["pose_correction"] = correction.to_dict() if correction is not None else None
+        summary["interpolate"] = _PREDICTORS["raw"].interpolate  # decoded neighbours an interpolated vertex needs
         (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
         plot(rows, tmp / "plot.png")
     print(table)

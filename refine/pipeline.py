@@ -55,6 +55,8 @@ class CommandConfig:
     """After the network, correct each frame's rigid motion by matching frame-0 patches of the input video (feedforward/pose.py; docs/network.md, "Pose correction"): auto (on, except with --mode retarget), on, off."""
     pose_depth: bool = False
     """With the pose correction, also move each frame along the line of sight to fit the scale of its matches (off by default: better on the procedural benchmark, worse on the real assets, where the network gets the mesh's size wrong; docs/network.md, "Depth from the scale of the matches")."""
+    decode_all: bool = False
+    """Decode every vertex with the network (default: a mesh of 2,000 vertices or more has about half of its vertices interpolated from their decoded neighbours, which is as accurate and about twice as fast; docs/network.md, "Decoding half the vertices")."""
     align: str = "auto"
     """Similarity alignment of the mesh to frame 0: auto (when the frame-0 IoU is below --align-iou), on, off."""
     align_iou: float = 0.6
@@ -404,11 +406,12 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         aligned = similarity.apply(rest)
 
         # feed-forward prediction (the input view: the first video)
-        from feedforward.predict import DEFAULT_POSE_CORRECTION, MotionPredictor
+        from feedforward.predict import DEFAULT_INTERPOLATE, DEFAULT_POSE_CORRECTION, MotionPredictor
 
         settings = replace(DEFAULT_POSE_CORRECTION, depth=config.pose_depth)
         predictor = MotionPredictor.from_checkpoint(config.checkpoint or SHIPPED_CHECKPOINT,
-                                                    pose_correction=settings if correct else None)
+                                                    pose_correction=settings if correct else None,
+                                                    interpolate=None if config.decode_all else DEFAULT_INTERPOLATE)
         predictor.seed = rcfg.seed
         image = predictor.model.config.image_size
         _, frames0, _ = inputs.views[0]
@@ -467,6 +470,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
             "normalization": asdict(norm), "alignment": alignment,
             "cameras": [v.camera.to_dict() for v in views], "network_camera": net_cam.to_dict(),
             "checkpoint": str(config.checkpoint or SHIPPED_CHECKPOINT), "pose_correction": predictor.pose_report,
+            "decoding": predictor.decode_report,
             "pose_settings": predictor.pose_correction.to_dict() if predictor.pose_correction is not None else None,
             "metrics": metrics,
             "refinement": refinement, "timings": timings, "memory_estimate_gb": need,

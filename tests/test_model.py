@@ -193,6 +193,92 @@ def test_the_inference_linear_is_torchs_linear():
     torch.testing.assert_close(fast.weight.grad, x.reshape(-1, 150).sum(0).expand(32, 150), rtol=1e-4, atol=1e-4)
 
 
+def test_the_decoding_split_interpolates_half_the_vertices_each_from_three_decoded_neighbours():
+    """On a sphere of 2,562 vertices: decoded and interpolated vertices partition the mesh, about half are
+    interpolated, each from at least 3 decoded one-ring neighbours with weights summing to 1 (none below -0.5), whose
+    weighted mean lies on the vertex's normal; the split follows the positions, not the vertices' order; None (or a
+    mesh without faces) decodes everything."""
+    import trimesh
+
+    from feedforward.surface import decoding_split
+    from render.io.mesh import vertex_normals
+
+    s = trimesh.creation.icosphere(4, radius=0.4)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    split = decoding_split(f, v)
+    assert np.array_equal(np.sort(np.concatenate([split.decoded, split.interpolated])), np.arange(len(v)))
+    assert 0.45 < len(split.interpolated) / len(v) < 0.6
+    w = split.weights.toarray()
+    np.testing.assert_allclose(w.sum(1), 1.0)
+    assert ((w != 0).sum(1) >= 3).all()
+    ring = s.vertex_neighbors
+    assert (w >= -0.5).all() and (np.abs(w).sum(1) <= 2 + 1e-9).all() and (w < 0).any()
+    for row, u in zip(w, split.interpolated):  # the weights sit on the decoded one-ring neighbours
+        assert set(split.decoded[row != 0]) == set(ring[u]) - set(split.interpolated)
+    offset = v[split.interpolated] - w @ v[split.decoded]
+    normal = vertex_normals(v, f)[split.interpolated]
+    tangential = offset - (offset * normal).sum(1, keepdims=True) * normal
+    assert np.abs(tangential).max() < 1e-3 * np.abs(offset).max()
+    order = np.random.default_rng(0).permutation(len(v))  # the same mesh, its vertices renumbered
+    moved = decoding_split(np.argsort(order)[f], v[order])
+    assert np.array_equal(np.sort(order[moved.interpolated]), split.interpolated)
+    for none in (decoding_split(f, v, None), decoding_split(f[:0], v)):
+        assert np.array_equal(none.decoded, np.arange(len(v))) and len(none.interpolated) == 0
+        positions = np.random.default_rng(1).random((3, len(v), 3))
+        np.testing.assert_array_equal(none.expand(positions, v), positions.astype(np.float32))
+
+
+def test_interpolated_vertices_follow_a_rigid_motion_exactly_and_a_bend_closely():
+    """``expand``: where the decoded vertices move rigidly, the interpolated ones do too (to rounding); under a
+    smooth bend they land near the bend's own positions, far nearer than their own neighbours' spacing."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from feedforward.surface import decoding_split
+
+    s = trimesh.creation.icosphere(4, radius=0.4)
+    v = np.asarray(s.vertices)
+    split = decoding_split(np.asarray(s.faces), v)
+    rot = Rotation.from_rotvec([[0, 0, 0], [0.3, -0.5, 0.9], [2.0, 0.1, -0.4]]).as_matrix()
+    moved = np.einsum("tij,vj->tvi", rot, v) + np.array([[0, 0, 0], [0.1, 0.2, -0.3], [-0.5, 0, 0.2]])[:, None]
+    got = split.expand(moved[:, split.decoded], v)
+    np.testing.assert_allclose(got, moved, atol=1e-6)
+    bent = v.copy()
+    bent[:, 0] += 0.5 * v[:, 1] ** 2  # a smooth bend
+    got = split.expand(bent[None, split.decoded], v)[0]
+    edge = np.linalg.norm(v[s.edges_unique[:, 0]] - v[s.edges_unique[:, 1]], axis=1).mean()
+    assert np.abs(got - bent).max() < 0.05 * edge
+    np.testing.assert_array_equal(got[split.decoded], bent[split.decoded].astype(np.float32))
+
+
+def test_the_predictor_decodes_only_the_split_and_interpolates_the_rest():
+    """With interpolation (the default) a large mesh is decoded at its split's vertices only, and those get exactly
+    the network's positions for them; small meshes, and ``interpolate=None``, are decoded whole."""
+    import trimesh
+
+    from feedforward.predict import INTERPOLATE_MIN_VERTICES
+    from feedforward.surface import decoding_split
+
+    big = trimesh.creation.icosphere(4, radius=0.4)
+    v, f = np.asarray(big.vertices, np.float32), np.asarray(big.faces)
+    assert len(v) >= INTERPOLATE_MIN_VERTICES
+    frames = np.random.default_rng(0).random((4, 32, 32, 3)).astype(np.float32)
+    seen = []
+    model = _NormalPush(TINY)
+    model.register_forward_hook(lambda m, args, out: seen.append(args[4].shape[1]))
+    whole = MotionPredictor(model, interpolate=None).predict_normalized(frames, v, f, np.ones_like(v))
+    part = MotionPredictor(model).predict_normalized(frames, v, f, np.ones_like(v))
+    split = decoding_split(f, v)
+    assert seen == [len(v), len(split.decoded)]
+    np.testing.assert_allclose(part[:, split.decoded], whole[:, split.decoded], atol=1e-6)
+    assert np.abs(part - whole).max() < 0.01 and not np.array_equal(part, whole)
+    np.testing.assert_array_equal(part[0], v)
+    small = trimesh.creation.icosphere(2, radius=0.4)
+    MotionPredictor(model).predict_normalized(frames, np.asarray(small.vertices, np.float32), np.asarray(small.faces),
+                                              np.ones((len(small.vertices), 3), np.float32))
+    assert seen[-1] == len(small.vertices)
+
+
 def test_window_plan_covers_every_frame_once_after_frame_0():
     for t in (1, 5, 256, 257, 1000):
         plans = window_plan(t, 256, 255)
@@ -305,7 +391,7 @@ def test_tiled_windows_give_each_windows_output_bit_for_bit():
     v, f = np.asarray(s.vertices, np.float32), np.asarray(s.faces)
     frames = np.random.default_rng(1).random((9, 16, 16, 3)).astype(np.float32)
     model = Signed(TINY)
-    got = MotionPredictor(model, window=4).predict_normalized(frames, v, f, np.ones_like(v))
+    got = MotionPredictor(model, window=4, interpolate=None).predict_normalized(frames, v, f, np.ones_like(v))
     assert (np.signbit(got[1:]) & (got[1:] == 0)).any()
     for ids in window_plan(9, 4, 3):
         with torch.no_grad():

@@ -235,6 +235,21 @@ def test_pose_depth_reaches_the_pose_correction(tiny, tmp_path):
         assert depth or report["pose_correction"]["frames_depth"] == 0
 
 
+def test_decode_all_decodes_every_vertex(tiny, tmp_path, monkeypatch):
+    """By default a mesh of at least INTERPOLATE_MIN_VERTICES vertices (here lowered to the ball's 162) has about
+    half of them interpolated; --decode-all decodes every one; the report says how many were decoded."""
+    import feedforward.predict as P
+
+    monkeypatch.setattr(P, "INTERPOLATE_MIN_VERTICES", 100)
+    for extra, name in ([], "split"), (["--decode-all"], "all"):
+        out = tmp_path / name
+        assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "0",
+                     "--decode-size", str(SIZE), "--quiet", "--no-compare-video", *extra]) == 0
+        decoding = json.loads((out / "report.json").read_text())["decoding"]
+        assert decoding["vertices"] == 162
+        assert decoding["decoded"] == 162 if extra else 60 < decoding["decoded"] < 110
+
+
 BAD = [
     (["missing.mp4", "--mesh", "{mesh}"], "video not found"),
     (["{video}", "--mesh", "missing.ply"], "mesh file not found"),
