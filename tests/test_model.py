@@ -158,6 +158,23 @@ def test_decoding_in_small_chunks_on_the_cpu_gives_the_same_positions(monkeypatc
     assert not torch.equal(whole, inputs[4][:, None].expand_as(whole))
 
 
+def test_the_inference_rms_norm_is_torchs_rms_norm():
+    """``RMSNorm`` (without gradients on the CPU: x times the reciprocal root mean square, times the weight) gives
+    ``nn.RMSNorm``'s numbers, with gradients its own path, and keeps its state-dict keys."""
+    from feedforward.model import RMSNorm
+
+    fast = RMSNorm(32)
+    fast.weight.data = torch.rand(32, generator=torch.Generator().manual_seed(0)) + 0.5
+    plain = torch.nn.RMSNorm(32)
+    plain.load_state_dict(fast.state_dict())
+    x = torch.randn(3, 7, 4, 32, generator=torch.Generator().manual_seed(1)) * 3
+    with torch.no_grad():
+        torch.testing.assert_close(fast(x), plain(x), atol=1e-6, rtol=1e-6)
+    y = fast(x.requires_grad_())
+    assert y.requires_grad
+    torch.testing.assert_close(y, plain(x))
+
+
 def test_decoding_from_frame_1_gives_the_later_frames_of_a_whole_decoding():
     """Inference skips the reference frame 0 (its positions are the rest pose): the later frames are those of a
     decoding of every frame, to the bit; a clip of frame 0 alone decodes to no frames."""
