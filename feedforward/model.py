@@ -180,9 +180,10 @@ def moment_features(frames: torch.Tensor, threshold: float = 0.05) -> torch.Tens
 
 class Linear(nn.Linear):
     """``nn.Linear`` (the same parameters and state-dict keys) whose inference on the CPU is a matrix product
-    followed by the bias added in place: the same numbers to the bit as the fused ``addmm`` that ``nn.Linear``
-    calls, and 1.2-1.3 times faster here on the decoder's (frame, vertex) rows (docs/network.md, "Speed of the fast
-    mode")."""
+    followed by the bias added in place, 1.2-1.3 times faster here than the fused ``addmm`` that ``nn.Linear`` calls
+    on the decoder's (frame, vertex) rows. For the decoder's input sizes (128, 150) the numbers are the same to the
+    bit; for larger ones (273, 512) ``addmm`` adds the bias before the last block of its sum, so the encoder keeps
+    ``nn.Linear`` (docs/network.md, "Decoding half the vertices")."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.is_grad_enabled() or x.device.type != "cpu" or self.bias is None or x.dim() < 2:
