@@ -273,12 +273,16 @@ def _axes(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _best_rotation(ref: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """The rotation that best maps ``ref`` [N, 3] onto ``target`` [N, 3] about their centroids (Procrustes; the
-    formula of :func:`regularizers.arap.rotation_from_covariance`, in numpy: one 3x3 matrix costs less there)."""
-    a, b = ref - ref.mean(0), target - target.mean(0)
+    """The rotation that best maps ``ref`` [N, 3] onto ``target`` [..., N, 3] about their centroids (Procrustes; the
+    formula of :func:`regularizers.arap.rotation_from_covariance`, in numpy: a few 3x3 matrices cost less there).
+    -> [..., 3, 3]."""
+    a, b = ref - ref.mean(0), target - target.mean(-2, keepdims=True)
     u, _, vh = np.linalg.svd(a.T @ b + 1e-12 * np.eye(3))
-    det = np.linalg.det(vh.T @ u.T)
-    return vh.T @ (np.array([1.0, 1.0, np.sign(det) + (det == 0)])[:, None] * u.T)
+    v, ut = np.swapaxes(vh, -1, -2), np.swapaxes(u, -1, -2)
+    det = np.linalg.det(v @ ut)
+    d = np.ones(det.shape + (3,))
+    d[..., 2] = np.sign(det) + (det == 0)
+    return v @ (d[..., :, None] * ut)
 
 
 def _robust_cost(r: np.ndarray, scale: float, loss: str) -> float:
@@ -605,7 +609,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             starts.append((net - centroid) @ previous[0].T + centroid + previous[1])
         # the searches are clipped to the box the windows can reach from either start, with a margin of a second
         # radius for the later rounds' moves; the correlations (with the patches warped by the latest estimate,
-        # the carried one when there is one) cover first the first round's windows, all of the box once needed
+        # the carried one when there is one) cover first the first round's windows, and grow where later ones go
         reach = np.concatenate([project(f[chosen]) for f in starts])
         margin = 2 * c.radius
         box = (int(np.clip(np.floor(reach[:, 0].min()) - margin, 0, w - 1)), int(np.clip(np.ceil(reach[:, 0].max()) + margin, 1, w)),

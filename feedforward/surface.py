@@ -10,6 +10,8 @@ import numpy as np
 
 from render.io.mesh import vertex_normals
 
+from .pose import _best_rotation
+
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
     """Area-weighted surface samples: (face ids [N], barycentric coordinates [N, 3])."""
@@ -57,14 +59,7 @@ class DecodingSplit:
         rest = np.asarray(rest, np.float64)
         ref = rest[self.decoded]
         positions = np.asarray(decoded_positions, np.float64)
-        a = ref - ref.mean(0)
-        b = positions - positions.mean(1, keepdims=True)
-        u, _, vh = np.linalg.svd(a.T[None] @ b + 1e-12 * np.eye(3))  # [T, 3, 3]: the sum over the vertices of a b^T
-        v, ut = vh.transpose(0, 2, 1), u.transpose(0, 2, 1)
-        flip = np.sign(np.linalg.det(v @ ut))
-        d = np.ones((t_count, 3))
-        d[:, 2] = flip + (flip == 0)
-        rot = v @ (d[:, :, None] * ut)  # [T, 3, 3]: R a ~ b
+        rot = _best_rotation(ref, positions)  # [T, 3, 3]
         mean = self.weights @ positions.transpose(1, 0, 2).reshape(len(self.decoded), -1)  # [I, T 3]
         offset = rest[self.interpolated] - self.weights @ ref  # [I, 3]
         out[:, self.interpolated] = mean.reshape(-1, t_count, 3).transpose(1, 0, 2) + offset @ rot.transpose(0, 2, 1)
