@@ -147,26 +147,46 @@ def _patch_norms(image: torch.Tensor, patch: int, pixels: np.ndarray) -> torch.T
     return (p - p.mean(0, keepdim=True)).norm(dim=0)
 
 
+def _dot_products(templates: torch.Tensor, padded: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
+    """The dot products of every template [N, 3, p, p] with the patch centred on every pixel in ``box`` of an
+    image zero-padded by p // 2 on each side (``padded`` [3, H + p - 1, W + p - 1]) -> [N, y1 - y0, x1 - x0],
+    pixel-major in memory ([y, x, N])."""
+    x0, x1, y0, y1 = box
+    patch = templates.shape[-1]
+    region = padded[None, :, y0:y1 + patch - 1, x0:x1 + patch - 1]
+    # channels last (the dot products pixel-major): the same numbers, about 10% faster here
+    return F.conv2d(region.contiguous(memory_format=torch.channels_last),
+                    templates.contiguous(memory_format=torch.channels_last))[0]
+
+
+def _patch_spreads(padded: torch.Tensor, box: tuple[int, int, int, int], patch: int) -> torch.Tensor:
+    """The norms of the zero-mean values of the ``patch``-pixel patch centred on every pixel in ``box`` of the
+    zero-padded image ``padded`` (:func:`_dot_products`'s), at least 1e-6 -> [y1 - y0, x1 - x0]. Each pixel's is the
+    same number whatever the box."""
+    x0, x1, y0, y1 = box
+    # the patches' sums and sums of squares as running sums along rows, then columns, in float64 (the variance is a
+    # difference of the two: float32 would lose most of a plain patch's digits); 5-10 times faster here than two
+    # convolutions with one filter of ones
+    values = padded[:, y0:y1 + patch - 1, x0:x1 + patch - 1].double()
+    sums = torch.stack([values.sum(0), (values * values).sum(0)])  # [2, y1 - y0 + patch - 1, x1 - x0 + patch - 1]
+    total, squares = sums.unfold(2, patch, 1).sum(-1).unfold(1, patch, 1).sum(-1)
+    spread = (squares - total * total / (3 * patch * patch)).clamp_min(0).sqrt().to(padded.dtype)
+    return spread.clamp_min(1e-6)
+
+
+def _padded(image: torch.Tensor, patch: int) -> torch.Tensor:
+    """``image`` [3, H, W] zero-padded by ``patch // 2`` on each side."""
+    half = patch // 2
+    return F.pad(image, (half, half, half, half))
+
+
 def _correlation_parts(templates: torch.Tensor, image: torch.Tensor,
                        box: tuple[int, int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`_correlations` as its numerator and denominator: the dot products of every template with every
     patch in ``box`` [N, y1 - y0, x1 - x0], and the norms of the patches' zero-mean values [y1 - y0, x1 - x0]
     (at least 1e-6). :func:`_best_in_window` divides only the windows it looks at."""
-    x0, x1, y0, y1 = box
-    patch = templates.shape[-1]
-    half = patch // 2
-    region = F.pad(image, (half, half, half, half))[None, :, y0:y1 + 2 * half, x0:x1 + 2 * half]
-    # channels last (the dot products pixel-major, [y, x, N] in memory): the same numbers, about 10% faster here
-    dots = F.conv2d(region.contiguous(memory_format=torch.channels_last),
-                    templates.contiguous(memory_format=torch.channels_last))[0]
-    # the patches' sums and sums of squares as running sums along rows, then columns, in float64 (the variance is a
-    # difference of the two: float32 would lose most of a plain patch's digits); 5-10 times faster here than two
-    # convolutions with one filter of ones
-    values = region[0].double()
-    sums = torch.stack([values.sum(0), (values * values).sum(0)])  # [2, y1 - y0 + patch - 1, x1 - x0 + patch - 1]
-    total, squares = sums.unfold(2, patch, 1).sum(-1).unfold(1, patch, 1).sum(-1)
-    spread = (squares - total * total / (3 * patch * patch)).clamp_min(0).sqrt().to(image.dtype)
-    return dots, spread.clamp_min(1e-6)
+    padded = _padded(image, templates.shape[-1])
+    return _dot_products(templates, padded, box), _patch_spreads(padded, box, templates.shape[-1])
 
 
 def _correlations(templates: torch.Tensor, image: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
@@ -204,41 +224,116 @@ _SLACK = 3
 projections moved by the fits) rarely leave it: with 3, 5 of 504 frames of the second held-out set needed more."""
 
 
-class _Search:
-    """The correlations of a frame's templates, computed over as little of the frame as the searches need.
+SEARCH_GROUPS = 4
+"""The templates are matched in this many groups of nearby points (:func:`_spatial_groups`), each group's
+correlations over the box of its own windows only: the boxes of a group's windows are smaller than the box of
+all of them. On the rendered held-out clip, 4 groups take about half the time of one box for all, the same output
+to the bit (docs/network.md, "Correlations in groups of nearby points")."""
+
+
+def _spatial_groups(points: np.ndarray, count: int) -> list[np.ndarray]:
+    """``points`` [N, 2] split into at most ``count`` groups of nearby points: each group is halved at its median
+    along its wider axis until there are ``count`` of them (fewer when the groups run out of points). -> sorted index
+    arrays, a partition of range(N)."""
+    groups = [np.arange(len(points))]
+    while len(groups) < count:
+        split = [i for i, g in enumerate(groups) if len(g) > 1][:count - len(groups)]
+        if not split:
+            break
+        halves = []
+        for i, g in enumerate(groups):
+            if i not in split:
+                halves.append(g)
+                continue
+            spans = points[g].max(0) - points[g].min(0)
+            order = g[np.argsort(points[g, int(np.argmax(spans))], kind="stable")]
+            halves += [np.sort(order[:len(g) // 2]), np.sort(order[len(g) // 2:])]
+        groups = halves
+    return groups
+
+
+class _Cover:
+    """The correlations of some templates, computed over as little of the frame as their searches need.
 
     The windows are clipped to ``bounds`` (the box they may reach). The correlations cover first only the box of the
-    windows around ``centres`` [N, 2] and :data:`_SLACK` pixels more, and grow (within ``bounds``) when a window
-    leaves them, at a later round's moved projections: the peaks are those of correlations over all of ``bounds``
-    (with a third of the area on the rendered held-out clip, the same output to the bit)."""
+    windows around ``centres`` [M, 2] (any number of windows per template) and :data:`_SLACK` pixels more, and grow
+    (within ``bounds``) when a window leaves them, at a later round's moved projections: the peaks are those of
+    correlations over all of ``bounds`` (the same output to the bit)."""
 
-    def __init__(self, templates: torch.Tensor, image: torch.Tensor, bounds: tuple[int, int, int, int],
-                 centres: np.ndarray, radius: int):
-        self.templates, self.image, self.bounds, self.radius = templates, image, bounds, radius
-        self.box = self.parts = None
+    def __init__(self, templates: torch.Tensor, padded: torch.Tensor, spread: torch.Tensor,
+                 bounds: tuple[int, int, int, int], centres: np.ndarray, radius: int):
+        """``padded``: the image zero-padded (:func:`_padded`); ``spread``: its :func:`_patch_spreads` over
+        ``bounds``."""
+        self.templates, self.padded, self.spread, self.bounds, self.radius = templates, padded, spread, bounds, radius
+        self.box = self.parts = self._windows = None
         self._cover(centres)
 
-    def _cover(self, centres: np.ndarray) -> None:
-        """Correlations over a box that holds the (clipped) windows around ``centres``."""
+    def _cover(self, centres: np.ndarray) -> tuple[int, int, int, int]:
+        """Correlations over a box that holds the (clipped) windows around ``centres``. -> the windows' extent
+        (lowest and highest column and row that they reach, before clipping)."""
         b0, b1, c0, c1 = self.bounds
         r = self.radius
-        first, last = (b0, c0), (b1 - 1, c1 - 1)
-        lo, hi = centres.min(0) - r, centres.max(0) + r
+        (lx, ly), (hx, hy) = (centres.min(0) - r).tolist(), (centres.max(0) + r).tolist()  # plain ints: cheaper than numpy here
+        extent = (lx, hx, ly, hy)
         box = self.box
+        clip = lambda value, low, high: min(max(value, low), high)
+        if box is not None and (clip(lx, b0, b1 - 1) >= box[0] and clip(hx, b0, b1 - 1) < box[1]
+                                and clip(ly, c0, c1 - 1) >= box[2] and clip(hy, c0, c1 - 1) < box[3]):
+            return extent
+        lx, hx = clip(lx - _SLACK, b0, b1 - 1), clip(hx + _SLACK, b0, b1 - 1)
+        ly, hy = clip(ly - _SLACK, c0, c1 - 1), clip(hy + _SLACK, c0, c1 - 1)
         if box is not None:
-            a, z = np.clip(lo, first, last), np.clip(hi, first, last)
-            if a[0] >= box[0] and z[0] < box[1] and a[1] >= box[2] and z[1] < box[3]:
-                return
-        lo, hi = np.clip(lo - _SLACK, first, last), np.clip(hi + _SLACK, first, last)
-        if box is not None:
-            lo, hi = np.minimum(lo, (box[0], box[2])), np.maximum(hi, (box[1] - 1, box[3] - 1))
-        self.box = (int(lo[0]), int(hi[0]) + 1, int(lo[1]), int(hi[1]) + 1)
-        self.parts = _correlation_parts(self.templates, self.image, self.box)
+            lx, hx, ly, hy = min(lx, box[0]), max(hx, box[1] - 1), min(ly, box[2]), max(hy, box[3] - 1)
+        self.box = (lx, hx + 1, ly, hy + 1)
+        x0, x1, y0, y1 = self.box
+        self.parts = (_dot_products(self.templates, self.padded, self.box),
+                      self.spread[y0 - c0:y1 - c0, x0 - b0:x1 - b0])
+        self._windows = None
+        return extent
 
     def best(self, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:func:`_best_in_window` of the templates at ``centres`` [N, 2] (pixels, column and row)."""
-        self._cover(centres)
-        return _best_in_window(self.parts[0], self.box, centres, self.radius, self.parts[1], self.bounds)
+        lx, hx, ly, hy = self._cover(centres)
+        r = self.radius
+        b0, b1, c0, c1 = self.bounds
+        if lx < b0 or ly < c0 or hx >= b1 or hy >= c1:  # some window clipped by the bounds
+            return _best_in_window(self.parts[0], self.box, centres, r, self.parts[1], self.bounds)
+        # no window clipped: the correlations divided once for the whole box (pixel-major, [y, x, N]), and each
+        # window read from them as a view of all windows (the same values, 3-4 times faster than gathering and
+        # dividing each window's)
+        side = 2 * r + 1
+        if self._windows is None:
+            dots, spread = self.parts
+            ncc = (dots.permute(1, 2, 0) / spread[:, :, None]).numpy()
+            self._windows = np.lib.stride_tricks.sliding_window_view(ncc, (side, side), axis=(0, 1))
+        rows = np.arange(len(centres))
+        window = self._windows[centres[:, 1] - r - self.box[2], centres[:, 0] - r - self.box[0], rows]
+        window = window.reshape(len(centres), -1)  # [N, side side]: row-major (row, column) offsets
+        k = window.argmax(1)
+        return np.stack([centres[:, 0] + k % side - r, centres[:, 1] + k // side - r], -1), window[rows, k]
+
+
+class _Search:
+    """The correlations of a frame's templates [N, 3, p, p] in ``image``, searched in windows of ``radius`` clipped to
+    ``bounds``, in :data:`SEARCH_GROUPS` groups of nearby points (:func:`_spatial_groups` of the mean of each
+    template's first windows ``centres`` [S N, 2], S starts one after the other), each a :class:`_Cover`."""
+
+    def __init__(self, templates: torch.Tensor, image: torch.Tensor, bounds: tuple[int, int, int, int],
+                 centres: np.ndarray, radius: int, groups: int = SEARCH_GROUPS):
+        per = centres.reshape(-1, len(templates), 2)  # [S, N, 2]
+        self.groups = _spatial_groups(per.mean(0), groups)
+        padded = _padded(image, templates.shape[-1])
+        spread = _patch_spreads(padded, bounds, templates.shape[-1])  # once for all groups
+        self.covers = [_Cover(templates[g].contiguous(), padded, spread, bounds, per[:, g].reshape(-1, 2), radius)
+                       for g in self.groups]
+
+    def best(self, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`_best_in_window` of the templates at ``centres`` [N, 2] (pixels, column and row): for each template,
+        the best pixel [N, 2] in its window and its correlation [N]."""
+        pixels, scores = np.empty((len(centres), 2), np.int64), np.empty(len(centres), np.float32)
+        for g, cover in zip(self.groups, self.covers):
+            pixels[g], scores[g] = cover.best(centres[g])
+        return pixels, scores
 
 
 def _skew(a: np.ndarray) -> np.ndarray:
@@ -250,7 +345,7 @@ def _skew(a: np.ndarray) -> np.ndarray:
 def _rodrigues(w: np.ndarray) -> np.ndarray:
     """The rotation by the vector ``w`` [3] (axis times angle, radians): I + sin(t) K + (1 - cos(t)) K^2, K the skew
     matrix of the unit axis (K^2 = k k^T - I), written out: this runs once a Gauss-Newton step."""
-    x, y, z = (float(a) for a in w)
+    x, y, z = np.asarray(w, np.float64).tolist()
     theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-12:
         return np.eye(3)
@@ -365,19 +460,24 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
     cost before, cost after)."""
     basis, crosses = _axes(camera)  # world -> camera axes (right, up, forward); for the Jacobian's cross products
     across = basis[:2].T  # [3, 2]: the translation's two directions
-    f = camera.focal_px
+    f, half_w, half_h = camera.focal_px, 0.5 * camera.width, 0.5 * camera.height
     offset = (centre - np.asarray(camera.position)) @ basis.T  # the centre in camera coordinates
     rel0 = points - centre
+    n = len(points)
 
     def project(rot, shift):
         a = rel0 @ rot.T
         cam = a @ basis.T + (offset + basis @ shift)
-        return a, cam, _pixels(cam, camera)
+        uv = np.empty((n, 2))  # _pixels, written into one array
+        np.add(half_w, f * cam[:, 0] / cam[:, 2], out=uv[:, 0])
+        np.subtract(half_h, f * cam[:, 1] / cam[:, 2], out=uv[:, 1])
+        return a, cam, uv
 
     rot, shift = np.eye(3), np.zeros(3)
     _, _, uv = project(rot, shift)
     before = _robust_cost(np.linalg.norm(uv - targets, axis=1), robust_px, loss)
-    jac = np.zeros((len(points), 2, 5))
+    jac = np.zeros((n, 2, 5))
+    damping = 1e-9 * np.eye(5)
     for _ in range(iterations):
         a, cam, uv = project(rot, shift)
         r = uv - targets  # [N, 2]
@@ -385,13 +485,13 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
         gx, gy = g * cam[:, 0] / cam[:, 2], g * cam[:, 1] / cam[:, 2]
         c = (a @ crosses).reshape(-1, 3, 3)  # [N, k, 3]: a x b_k
         # rotation (left: d(uv)/d(omega) = a x d(uv)/d(world)), shift (across: right and up)
-        jac[:, 0, :3] = g[:, None] * c[:, 0] - gx[:, None] * c[:, 2]
-        jac[:, 1, :3] = gy[:, None] * c[:, 2] - g[:, None] * c[:, 1]
+        np.subtract(g[:, None] * c[:, 0], gx[:, None] * c[:, 2], out=jac[:, 0, :3])
+        np.subtract(gy[:, None] * c[:, 2], g[:, None] * c[:, 1], out=jac[:, 1, :3])
         jac[:, 0, 3], jac[:, 1, 4] = g, -g
         w = _robust_weights(np.sqrt(r[:, 0] ** 2 + r[:, 1] ** 2), robust_px, loss)
         j2 = jac.reshape(-1, 5)
-        wj = j2 * np.repeat(w, 2)[:, None]
-        step = -np.linalg.solve(j2.T @ wj + 1e-9 * np.eye(5), wj.T @ r.reshape(-1))
+        wj = (jac * w[:, None, None]).reshape(-1, 5)
+        step = -np.linalg.solve(j2.T @ wj + damping, wj.T @ r.reshape(-1))
         rot = _rodrigues(step[:3]) @ rot
         shift = shift + across @ step[3:]
     _, _, uv = project(rot, shift)

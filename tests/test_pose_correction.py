@@ -13,8 +13,8 @@ import trimesh
 from feedforward.model import MotionNetwork, NetworkConfig
 from feedforward.pose import (PoseCorrection, _Search, _axes, _best_in_window, _best_rotation as best_rotation,
                               _correlation_parts, _correlations, _patch_norms, _projector, _robust_cost,
-                              _robust_weights, _rodrigues, _smoothed_corrections, _smoothed_depths, correct_poses,
-                              fit_correction, fit_depth, tangent_frames, warped_templates)
+                              _robust_weights, _rodrigues, _smoothed_corrections, _smoothed_depths, _spatial_groups,
+                              correct_poses, fit_correction, fit_depth, tangent_frames, warped_templates)
 from feedforward.predict import MotionPredictor
 from regularizers.arap import rotation_from_covariance
 from render.camera import default_camera
@@ -93,23 +93,49 @@ def test_windows_divide_only_what_they_look_at():
             got = _best_in_window(parts[0], box, centres, radius, parts[1])
             np.testing.assert_array_equal(got[0], want[0])
             np.testing.assert_array_equal(got[1], want[1])
-    # the search covers first only its windows' box (and a slack), grows where later windows leave it, and finds
-    # the peaks of the correlations over all of its bounds, windows clipped to those bounds
-    for radius in (1, 4):
-        search = _Search(templates, image, box, centres[:1] + np.arange(6)[:, None], radius)
-        first = search.box
-        assert first[1] - first[0] < box[1] - box[0] and first[3] - first[2] < box[3] - box[2]
-        for moved in (centres[:1] + np.arange(6)[:, None], centres, centres + 1):
+    # the search covers first only its windows' boxes (one per group of nearby templates, and a slack), grows where
+    # later windows leave them, and finds the peaks of the correlations over all of its bounds, windows clipped to
+    # those bounds (the windows inside the bounds read from a view of the divided correlations, the others
+    # gathered: both the same)
+    for radius, groups in ((1, 1), (4, 1), (1, 4), (4, 4), (4, 6)):
+        search = _Search(templates, image, box, centres[:1] + np.arange(6)[:, None], radius, groups)
+        assert len(search.covers) == groups
+        first = [cover.box for cover in search.covers]
+        for b in first:
+            assert b[1] - b[0] < box[1] - box[0] and b[3] - b[2] < box[3] - box[2]
+        line = centres[:1] + np.arange(6)[:, None]
+        for moved in (line, centres, centres + 1, centres[:1] + 2 * np.arange(6)[:, None]):
             got = search.best(moved)
             want = _best_in_window(ncc, box, moved, radius)
             np.testing.assert_array_equal(got[0], want[0])
             np.testing.assert_allclose(got[1], want[1], rtol=1e-6)
-        assert search.box != first
+        assert [cover.box for cover in search.covers] != first
     pixels = np.array([0, 39, 40 * 15 + 7, 30 * 40 - 1, 40 * 29])
     unfolded = torch.nn.functional.unfold(image[None], 7, padding=3)[0]  # every pixel's patch, [3 7 7, H W]
     whole = (unfolded - unfolded.mean(0, keepdim=True)).norm(dim=0)
     np.testing.assert_allclose(_patch_norms(image, 7, pixels), whole[pixels], rtol=1e-6, atol=0)
     assert _patch_norms(image, 7, pixels[:0]).shape == (0,)
+
+
+def test_spatial_groups_split_nearby_points():
+    """The groups partition the points into halves of halves, each group's points on one side of the median along
+    its wider axis; with fewer points than groups, one point a group."""
+    rng = np.random.default_rng(3)
+    points = np.concatenate([rng.uniform([0, 0], [10, 4], (40, 2)), rng.uniform([20, 0], [30, 4], (40, 2))])
+    for count in (1, 2, 3, 4, 8):
+        groups = _spatial_groups(points, count)
+        assert len(groups) == count
+        np.testing.assert_array_equal(np.sort(np.concatenate(groups)), np.arange(len(points)))
+        assert max(map(len, groups)) - min(map(len, groups)) <= len(points) // 4
+        for g in groups:
+            assert (np.diff(g) > 0).all()
+    left, right = _spatial_groups(points, 2)  # wider along x: split at the median column, the gap between the halves
+    np.testing.assert_array_equal(left, np.arange(40))
+    np.testing.assert_array_equal(right, np.arange(40, 80))
+    fine = _spatial_groups(points, 4)
+    for g in fine:
+        assert (points[g, 0] < 15).all() or (points[g, 0] > 15).all()
+    assert [len(g) for g in _spatial_groups(points[:3], 8)] == [1, 1, 1]
 
 
 @pytest.mark.parametrize("loss", ["cauchy", "huber"])
