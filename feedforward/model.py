@@ -302,19 +302,17 @@ class CrossDecoder(nn.Module):
         """The same attention without gradients, rearranged for speed (the same numbers up to rounding; docs/network.md,
         "Speed of the fast mode"): the query's RMS-norm weight and the 1/sqrt(d/h) scale go to the few keys, the
         output projection to the values (out(sum_k p_k v_k) = sum_k p_k out(v_k)), the heads' scores come from one
-        matrix product per frame with the keys of all heads as a block-diagonal matrix (zeros elsewhere: no sum
-        changes), and the heads' weighted values are summed by one more. PyTorch's own attention takes its slow,
-        unfused path here (few keys; queries shared across frames or permuted)."""
+        matrix product per frame and head, and the heads' weighted values are summed by one more. PyTorch's own
+        attention takes its slow, unfused path here (few keys; queries shared across frames or permuted)."""
         b, tq, v, d = base.shape
         t, k, h, dh = ctx.shape[1], ctx.shape[2], self.heads, d // self.heads
         q = self.q(self.norm_q(base)).view(b, tq, v, h, dh)
-        q = _rms_normalized(q, torch.finfo(q.dtype).eps if self.q_norm.eps is None else self.q_norm.eps).view(b, tq, v, d)
+        q = _rms_normalized(q, torch.finfo(q.dtype).eps if self.q_norm.eps is None else self.q_norm.eps)
         keys = self.k_norm(self.k(ctx).view(b, t, k, h, dh)) * (self.q_norm.weight * dh ** -0.5)
-        eye = torch.eye(h, dtype=keys.dtype, device=keys.device)
-        blocks = (keys.permute(0, 1, 3, 4, 2)[:, :, :, :, None, :] * eye[:, None, :, None]).reshape(b, t, d, h * k)
         projected = torch.einsum("btkhe,dhe->bthkd", values, self.out.weight.view(d, h, dh))  # [B, T, h, K, d]
-        scores = torch.matmul(q, blocks)  # [B, T, V, h K]
-        weights = scores.view(-1, k).softmax(-1).view(b * t, v, h * k)  # (softmax is 3 times faster in 2-D)
+        # per head (twice as fast as one product with the heads' keys as a block-diagonal matrix, the same bits)
+        scores = torch.matmul(q.transpose(2, 3), keys.permute(0, 1, 3, 4, 2))  # [B, T, h, V, K]
+        weights = scores.transpose(2, 3).reshape(-1, k).softmax(-1).view(b * t, v, h * k)  # (softmax: faster in 2-D)
         out = (base + self.out.bias).expand(b, t, v, d).contiguous().view(b * t, v, d)  # its own memory: added to in place
         return out.baddbmm_(weights, projected.reshape(b * t, h * k, d)).view(b, t, v, d)
 

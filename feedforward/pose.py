@@ -227,8 +227,9 @@ projections moved by the fits) rarely leave it: with 3, 5 of 504 frames of the s
 SEARCH_GROUPS = 4
 """The templates are matched in this many groups of nearby points (:func:`_spatial_groups`), each group's
 correlations over the box of its own windows only: the boxes of a group's windows are smaller than the box of
-all of them. On the rendered held-out clip, 4 groups take about half the time of one box for all, the same output
-to the bit (docs/network.md, "Correlations in groups of nearby points")."""
+all of them. On the rendered held-out clip, 4 groups compute 0.43 of the correlations of one box for all and take
+about 30% less time (6 and 8 groups are no faster), the same output to the bit (docs/network.md, "Correlations in
+groups of nearby points")."""
 
 
 def _spatial_groups(points: np.ndarray, count: int) -> list[np.ndarray]:
@@ -273,7 +274,8 @@ class _Cover:
         (lowest and highest column and row that they reach, before clipping)."""
         b0, b1, c0, c1 = self.bounds
         r = self.radius
-        (lx, ly), (hx, hy) = (centres.min(0) - r).tolist(), (centres.max(0) + r).tolist()  # plain ints: cheaper than numpy here
+        # plain ints: cheaper than numpy here
+        (lx, ly), (hx, hy) = (centres.min(0) - r).tolist(), (centres.max(0) + r).tolist()
         extent = (lx, hx, ly, hy)
         box = self.box
         clip = lambda value, low, high: min(max(value, low), high)
@@ -367,11 +369,13 @@ def _axes(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     return basis, crosses
 
 
-def _best_rotation(ref: np.ndarray, target: np.ndarray) -> np.ndarray:
+def _best_rotation(ref: np.ndarray, target: np.ndarray, ref_centre: np.ndarray | None = None,
+                   target_centre: np.ndarray | None = None) -> np.ndarray:
     """The rotation that best maps ``ref`` [N, 3] onto ``target`` [..., N, 3] about their centroids (Procrustes; the
     formula of :func:`regularizers.arap.rotation_from_covariance`, in numpy: a few 3x3 matrices cost less there).
-    -> [..., 3, 3]."""
-    a, b = ref - ref.mean(0), target - target.mean(-2, keepdims=True)
+    The centroids (``ref.mean(0)``, ``target.mean(-2)``) may be given where they are known. -> [..., 3, 3]."""
+    a = ref - (ref.mean(0) if ref_centre is None else ref_centre)
+    b = target - (target.mean(-2, keepdims=True) if target_centre is None else target_centre[..., None, :])
     u, _, vh = np.linalg.svd(a.T @ b + 1e-12 * np.eye(3))
     v, ut = np.swapaxes(vh, -1, -2), np.swapaxes(u, -1, -2)
     det = np.linalg.det(v @ ut)
@@ -662,23 +666,24 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         px, ncc = search.best(np.floor(proj).astype(np.int64))
         return q, proj, px + 0.5, still & (ncc > c.min_ncc)
 
-    def fit_rounds(frame, search):
-        """Match-and-fit rounds from ``frame``, each kept only where it lowers the cost by ``min_gain``.
-        -> (frame, the match counts of the fits kept, the frame's matches when the last round found them)."""
+    def fit_rounds(frame, search, centre=None):
+        """Match-and-fit rounds from ``frame`` (its centroid ``centre``, if known), each kept only where it lowers the
+        cost by ``min_gain``. -> (frame, the match counts of the fits kept, the frame's matches when the last round
+        found them)."""
         kept = []
         for _ in range(c.rounds):
             found = matches(frame, search)
             q, _, target, ok = found
             if ok.sum() < c.min_matches:
                 break
-            centre = frame.mean(0)
+            centre = frame.mean(0) if centre is None else centre
             rot_c, shift, before, after = fit_correction(q[ok], target[ok], centre, cam, c.iterations, c.robust_px,
                                                          c.loss)
             if not after < (1 - c.min_gain) * before:
                 break
             frame = (frame - centre) @ rot_c.T + centre + shift
             kept.append(int(ok.sum()))
-            found = None
+            found = centre = None
         return frame, kept, found
 
     def unsupported(rounds, search):
@@ -703,10 +708,10 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     previous = None  # the previous frame's kept correction (rotation about the centroid, centroid shift)
     for t in range(1, t_count):
         net = np.asarray(out[t], np.float64)
+        net_centre = net.mean(0)  # (a mean over the rows of [V, 3] costs as much as a transform of the mesh here)
         starts = [net]
         if c.carry and previous is not None:
-            centroid = net.mean(0)
-            starts.append((net - centroid) @ previous[0].T + centroid + previous[1])
+            starts.append((net - net_centre) @ previous[0].T + net_centre + previous[1])
         # the searches are clipped to the box the windows can reach from either start, with a margin of a second
         # radius for the later rounds' moves; the correlations (with the patches warped by the latest estimate,
         # the carried one when there is one) cover first the first round's windows, and grow where later ones go
@@ -717,7 +722,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
         templates = fixed if fixed is not None else warped_templates(video[0], cam, points, tangents,
                                                                       starts[-1][chosen], c.patch)
         search = _Search(templates, video[t], box, np.floor(reach).astype(np.int64), c.radius)
-        own = fit_rounds(net, search)
+        own = fit_rounds(net, search, net_centre)
         candidates = [own] if own[1] else []  # (frame, kept fits), the preferred one first
         if len(starts) > 1:
             carried = fit_rounds(starts[1], search)
@@ -737,7 +742,9 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             report["frames_corrected"] += 1
             report["frames_carried"] += frame is not own[0]
             matches_total, fits = matches_total + sum(kept), fits + len(kept)
-            previous = corrections[t] = (_best_rotation(net, frame), frame.mean(0) - net.mean(0))
+            frame_centre = frame.mean(0)
+            rotation = _best_rotation(net, frame, net_centre, frame_centre)
+            previous = corrections[t] = (rotation, frame_centre - net_centre)
         if c.depth and candidates:  # the scale of the matches of the corrected frame: its depth
             frame = out[t].astype(np.float64)
             q, _, target, ok = matches(frame, search)
