@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import sys
 import time
 from pathlib import Path
 from dataclasses import asdict, dataclass, field, replace
@@ -54,6 +55,17 @@ METRIC_SIZE = 256
 """Longer side, in pixels, at which the input-view fit is judged (escalation; the benchmark's size)."""
 
 
+def _set_deterministic(mode: bool, warn_only: bool) -> None:
+    """``torch.use_deterministic_algorithms`` without its import of ``torch._inductor`` (2-3 s here, to set a flag of
+    the compiler, which this project never runs): torch's own switch of the eager operations, and the public call
+    where the compiler is loaded already (its flag is then set too) or the switch is missing (another torch)."""
+    switch = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if switch is None or "torch._inductor" in sys.modules:
+        torch.use_deterministic_algorithms(mode, warn_only=warn_only)
+    else:
+        switch(mode, warn_only=warn_only)
+
+
 @contextlib.contextmanager
 def deterministic_torch(on: bool):
     """torch's deterministic algorithms while refining (with two CPU threads, ``index_add`` and the
@@ -63,11 +75,11 @@ def deterministic_torch(on: bool):
         yield
         return
     before, warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
-    torch.use_deterministic_algorithms(True, warn_only=True)
+    _set_deterministic(True, warn_only=True)
     try:
         yield
     finally:
-        torch.use_deterministic_algorithms(before, warn_only=warn)
+        _set_deterministic(before, warn_only=warn)
 
 
 @dataclass

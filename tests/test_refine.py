@@ -274,6 +274,23 @@ def test_deterministic_refinement_is_bitwise_reproducible():
     assert not torch.are_deterministic_algorithms_enabled()
 
 
+def test_deterministic_mode_does_not_load_the_compiler():
+    """Switching torch's deterministic algorithms on and off for a refinement does not import torch._inductor (2-3 s
+    here; torch.use_deterministic_algorithms imports it to set the compiler's flag), in a fresh process."""
+    import subprocess
+    import sys
+
+    code = ("import sys, torch\n"
+            "from refine.optimize import deterministic_torch\n"
+            "with deterministic_torch(True):\n"
+            "    assert torch.are_deterministic_algorithms_enabled()\n"
+            "    assert torch.is_deterministic_algorithms_warn_only_enabled()\n"
+            "assert not torch.are_deterministic_algorithms_enabled()\n"
+            "print('torch._inductor' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_a_mesh_split_at_seams_is_refined_as_one_surface():
     """A file that stores every face with its own vertices (flat shading, UV seams: Fox.glb is 576 separate
     triangles) is welded for the graph, ARAP and the Laplacian: the graph gets the connected surface's
