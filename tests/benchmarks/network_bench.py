@@ -3,8 +3,8 @@
     .venv/bin/python tests/benchmarks/network_bench.py [--checkpoint PATH] [--no-pose-correction]
 
 Cases (each in its own process, so that peak RSS is its own): a 12-frame clip with a 5k-vertex mesh
-(FPS = frames / seconds, median of 5 after a warm-up), a 300-frame clip with 5k vertices, and a
-12-frame clip with a 100k-vertex mesh, each timed as the product runs it: the network, then the correction of
+(FPS = frames / seconds, the median of 5 after a warm-up, and the best of the 5), a 300-frame clip with 5k
+vertices, and a 12-frame clip with a 100k-vertex mesh, each timed as the product runs it: the network, then the correction of
 feedforward/pose.py (default settings; ``--no-pose-correction``: the network alone), matched on 256-pixel frames of noise: every point is textured
 and matched in every frame, and the matches fail, so each frame costs its correlations and one fit; and a
 fourth case where it succeeds: the first 12 frames of a rendered held-out clip (the hexapod's random motion
@@ -26,14 +26,15 @@ CASES = {"12 frames, 5k vertices": (12, 5000), "300 frames, 5k vertices": (300, 
 RENDERED = "12 frames of a rendered held-out clip"
 
 
-def _median_seconds(run, repeats: int) -> float:
-    """Median wall time of ``repeats`` calls of ``run()``."""
+def _seconds(run, repeats: int) -> tuple[float, float]:
+    """Median and least wall time of ``repeats`` calls of ``run()`` (the least: this machine's speed moves from second
+    to second with its other load)."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         run()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def one(name: str, checkpoint: str, pose_correction: bool = False) -> dict:
@@ -61,10 +62,10 @@ def one(name: str, checkpoint: str, pose_correction: bool = False) -> dict:
     full = np.random.default_rng(1).random((frames, 256, 256, 3)).astype(np.float32) if pose_correction else None
     colors = np.full_like(v, 0.7)
     predictor.predict_normalized(video[:2], v, f, colors, pose_frames=None if full is None else full[:2])
-    seconds = _median_seconds(lambda: predictor.predict_normalized(video, v, f, colors, pose_frames=full),
-                              5 if frames <= 12 else 1)
+    seconds, best = _seconds(lambda: predictor.predict_normalized(video, v, f, colors, pose_frames=full),
+                             5 if frames <= 12 else 1)
     return {"case": name, "vertices": int(len(v)), "frames": frames, "seconds": seconds, "fps": frames / seconds,
-            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "best_fps": frames / best, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
 def _rendered(predictor) -> dict:
@@ -88,10 +89,10 @@ def _rendered(predictor) -> dict:
     gt = case.gt
     args = (small, gt.vertices[0], gt.faces, gt.colors)
     predictor.predict_normalized(small[:2], *args[1:], pose_frames=full[:2])
-    seconds = _median_seconds(lambda: predictor.predict_normalized(*args, pose_frames=full), 5)
+    seconds, best = _seconds(lambda: predictor.predict_normalized(*args, pose_frames=full), 5)
     return {"case": RENDERED, "vertices": int(gt.vertices.shape[1]), "frames": 12, "seconds": seconds,
-            "fps": 12 / seconds, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "report": predictor.pose_report}
+            "fps": 12 / seconds, "best_fps": 12 / best,
+            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "report": predictor.pose_report}
 
 
 def main() -> None:
@@ -105,13 +106,15 @@ def main() -> None:
     if args.one:
         print(json.dumps(one(args.one, args.checkpoint, args.pose_correction)))
         return
-    print("| case | vertices | seconds | frames per second | peak RSS, MB |\n|---|---|---|---|---|")
+    print("| case | vertices | seconds (median) | frames per second (median) | best frames per second | peak RSS, MB |\n"
+          "|---|---|---|---|---|---|")
     for name in [*CASES, RENDERED]:
         out = subprocess.run([sys.executable, __file__, "--one", name, "--checkpoint", args.checkpoint]
                              + (["--pose-correction"] if args.pose_correction else ["--no-pose-correction"]),
                              capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
         r = json.loads(out)
-        print(f"| {r['case']} | {r['vertices']:,} | {r['seconds']:.3f} | {r['fps']:.1f} | {r['peak_mb']:.0f} |", flush=True)
+        print(f"| {r['case']} | {r['vertices']:,} | {r['seconds']:.3f} | {r['fps']:.1f} | {r['best_fps']:.1f} | "
+              f"{r['peak_mb']:.0f} |", flush=True)
 
 
 if __name__ == "__main__":
