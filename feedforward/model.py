@@ -310,7 +310,9 @@ class CrossDecoder(nn.Module):
         q = _rms_normalized(q, torch.finfo(q.dtype).eps if self.q_norm.eps is None else self.q_norm.eps)
         keys = self.k_norm(self.k(ctx).view(b, t, k, h, dh)) * (self.q_norm.weight * dh ** -0.5)
         projected = torch.einsum("btkhe,dhe->bthkd", values, self.out.weight.view(d, h, dh))  # [B, T, h, K, d]
-        # per head (twice as fast as one product with the heads' keys as a block-diagonal matrix, the same bits)
+        # per head: a quarter of the multiply-adds of one product with the heads' keys as a block-diagonal matrix, twice
+        # as fast; the same bits for the shipped sizes (width 128, 4 heads, 32 keys) and the paper's (768, 12), not for
+        # every size (64 and 4 heads with 8 keys differ by a float32 step)
         scores = torch.matmul(q.transpose(2, 3), keys.permute(0, 1, 3, 4, 2))  # [B, T, h, V, K]
         weights = scores.transpose(2, 3).reshape(-1, k).softmax(-1).view(b * t, v, h * k)  # (softmax: faster in 2-D)
         out = (base + self.out.bias).expand(b, t, v, d).contiguous().view(b * t, v, d)  # its own memory: added to in place

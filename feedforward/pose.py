@@ -211,25 +211,28 @@ def _best_in_window(ncc: torch.Tensor, box: tuple[int, int, int, int], centres: 
     cy = np.clip(centres[:, 1:] + offsets, c0, c1 - 1) - y0
     n, side, rows = len(centres), 2 * radius + 1, np.arange(len(centres))
     at = ((cy * (x1 - x0))[:, :, None] + cx[:, None, :]).reshape(n, -1)  # the windows' pixels in the box, [N, side side]
-    flat = ncc.permute(1, 2, 0).numpy().reshape(-1)  # pixel-major: a view of _correlation_parts' dot products
+    flat = ncc.permute(1, 2, 0).numpy().reshape(-1)  # pixel-major (a view where ncc is _dot_products' own array)
     window = np.take(flat, at * n + rows[:, None])
     if spread is not None:
-        window /= np.take(spread.numpy().reshape(-1), at)
+        window /= np.take(spread.numpy().reshape(-1), at)  # (a slice of a larger spread: reshape copies it)
     k = window.argmax(1)
     return np.stack([cx[rows, k % side] + x0, cy[rows, k // side] + y0], -1), window[rows, k]
 
 
 _SLACK = 3
 """Pixels added on each side of the box that the correlations cover, so that the later rounds' windows (the
-projections moved by the fits) rarely leave it: with 3, 5 of 504 frames of the second held-out set needed more."""
+projections moved by the fits) rarely leave it: with 3, 5 of 504 frames of the second held-out set needed more
+(measured with one box per frame, before :data:`SEARCH_GROUPS`)."""
 
 
 SEARCH_GROUPS = 4
 """The templates are matched in this many groups of nearby points (:func:`_spatial_groups`), each group's
 correlations over the box of its own windows only: the boxes of a group's windows are smaller than the box of
-all of them. On the rendered held-out clip, 4 groups compute 0.43 of the correlations of one box for all and take
-about 30% less time (6 and 8 groups are no faster), the same output to the bit (docs/network.md, "Correlations in
-groups of nearby points")."""
+all of them. On the rendered held-out clip, 4 groups compute 0.43 of the correlations of one box for all, and
+their correlations take about 30% less time (52 against 75 ms a call of :func:`correct_poses`; 6 and 8 groups are no
+faster). A convolution of a subset of the templates over a sub-box gives the same bits as over the whole for the
+default patch (7; also 5, 9, 11 and 15 checked), so the output is the same to the bit; with 3-pixel patches oneDNN's
+numbers differ by about 1e-6 (docs/network.md, "Correlations in groups of nearby points")."""
 
 
 def _spatial_groups(points: np.ndarray, count: int) -> list[np.ndarray]:
@@ -301,7 +304,7 @@ class _Cover:
         if lx < b0 or ly < c0 or hx >= b1 or hy >= c1:  # some window clipped by the bounds
             return _best_in_window(self.parts[0], self.box, centres, r, self.parts[1], self.bounds)
         # no window clipped: the correlations divided once for the whole box (pixel-major, [y, x, N]), and each
-        # window read from them as a view of all windows (the same values, 3-4 times faster than gathering and
+        # window read from them as a view of all windows (the same values, about 3 times faster than gathering and
         # dividing each window's)
         side = 2 * r + 1
         if self._windows is None:
@@ -328,11 +331,12 @@ class _Search:
         spread = _patch_spreads(padded, bounds, templates.shape[-1])  # once for all groups
         self.covers = [_Cover(templates[g].contiguous(), padded, spread, bounds, per[:, g].reshape(-1, 2), radius)
                        for g in self.groups]
+        self.dtype = spread.numpy().dtype  # the correlations' (the image's)
 
     def best(self, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:func:`_best_in_window` of the templates at ``centres`` [N, 2] (pixels, column and row): for each template,
         the best pixel [N, 2] in its window and its correlation [N]."""
-        pixels, scores = np.empty((len(centres), 2), np.int64), np.empty(len(centres), np.float32)
+        pixels, scores = np.empty((len(centres), 2), np.int64), np.empty(len(centres), self.dtype)
         for g, cover in zip(self.groups, self.covers):
             pixels[g], scores[g] = cover.best(centres[g])
         return pixels, scores

@@ -56,8 +56,8 @@ METRIC_SIZE = 256
 
 
 def _set_deterministic(mode: bool, warn_only: bool) -> None:
-    """``torch.use_deterministic_algorithms`` without its import of ``torch._inductor`` (2-3 s here, to set a flag of
-    the compiler, which this project never runs): torch's own switch of the eager operations, and the public call
+    """``torch.use_deterministic_algorithms`` without its import of ``torch._inductor`` (1.9-2.8 s here, to set a flag
+    of the compiler, which this project never runs): torch's own switch of the eager operations, and the public call
     where the compiler is loaded already (its flag is then set too) or the switch is missing (another torch)."""
     switch = getattr(torch._C, "_set_deterministic_algorithms", None)
     if switch is None or "torch._inductor" in sys.modules:

@@ -275,8 +275,8 @@ def test_deterministic_refinement_is_bitwise_reproducible():
 
 
 def test_deterministic_mode_does_not_load_the_compiler():
-    """Switching torch's deterministic algorithms on and off for a refinement does not import torch._inductor (2-3 s
-    here; torch.use_deterministic_algorithms imports it to set the compiler's flag), in a fresh process."""
+    """Switching torch's deterministic algorithms on and off for a refinement does not import torch._inductor
+    (1.9-2.8 s here; torch.use_deterministic_algorithms imports it to set the compiler's flag), in a fresh process."""
     import subprocess
     import sys
 
