@@ -403,10 +403,10 @@ def _robust_weights(r: np.ndarray, scale: float, loss: str) -> np.ndarray:
 
 
 def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents orthogonal to each unit normal [N, 3] and to each other."""
+    """Two unit tangents orthogonal to each unit normal [N, 3] and to each other (zeros for a zero normal)."""
     helper = np.where(np.abs(normals[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     first = np.cross(normals, helper)
-    first /= np.linalg.norm(first, axis=1, keepdims=True)
+    first /= np.maximum(np.linalg.norm(first, axis=1, keepdims=True), 1e-12)
     return first, np.cross(normals, first)
 
 

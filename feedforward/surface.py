@@ -10,7 +10,7 @@ import numpy as np
 
 from render.io.mesh import vertex_normals
 
-from .pose import _best_rotation
+from .pose import _best_rotation, tangent_frames
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator):
@@ -151,11 +151,7 @@ def _weights(position: np.ndarray, normals: np.ndarray, interpolated: np.ndarray
     turn barely moves the vertex from where it belongs). -> (weights [I, k], which vertices lie too far outside
     their neighbours for that: a weight below -:data:`MAX_NEGATIVE`)."""
     uniform = valid / valid.sum(1, keepdims=True)
-    normal = normals[interpolated]
-    helper = np.where(np.abs(normal[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    first = np.cross(normal, helper)
-    first /= np.maximum(np.linalg.norm(first, axis=1, keepdims=True), 1e-12)
-    second = np.cross(normal, first)
+    first, second = tangent_frames(normals[interpolated])
     rel = position[near] - position[interpolated][:, None]  # [I, k, 3]
     # the constraints C w = (0, 0, 1), C's rows the neighbours' tangent coordinates (x, y: the weighted mean's, both
     # 0) and ones (the weights' sum); w = u + C^T (C C^T)^-1 ((0, 0, 1) - C u), the 3x3 C C^T solved by its adjugate
