@@ -38,7 +38,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from render.camera import Camera
+from render.camera import Camera, visible_vertices
 from render.errors import InputError, check_integer_fields
 
 
@@ -638,14 +638,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
     v = np.asarray(vertices, np.float64)
     normals = vertex_normals(v, np.asarray(faces))
     uv, depth = (x.numpy() for x in cam.project(torch.from_numpy(v)))
-    to_cam = np.asarray(cam.position) - v
-    facing = (normals * to_cam).sum(1) > 0.3 * np.linalg.norm(to_cam, axis=1)
-    inside = (uv[:, 0] >= half) & (uv[:, 0] < w - half) & (uv[:, 1] >= half) & (uv[:, 1] < h - half) & (depth > 0)
-    cw, ch = (w + 1) // 2, (h + 1) // 2
-    cell = np.clip(np.floor(uv[:, 1] / 2), 0, ch - 1).astype(np.int64) * cw + np.clip(np.floor(uv[:, 0] / 2), 0, cw - 1).astype(np.int64)
-    nearest = np.full(cw * ch, np.inf)
-    np.minimum.at(nearest, cell[inside], depth[inside])
-    seen = facing & inside & (depth < nearest[cell] + 0.03)
+    seen = visible_vertices(v, normals, uv, depth, cam.position, w, h, margin=half, facing=0.3)
     pix0 = np.floor(uv).astype(np.int64)
     flat0 = np.clip(pix0[:, 1], 0, h - 1) * w + np.clip(pix0[:, 0], 0, w - 1)
     shown = np.nonzero(seen)[0]

@@ -10,6 +10,7 @@ residuals). Each iteration renders a mini-batch of frames from every input view 
   + w_prior * |frame - raw|^2                                                       feed-forward prior
   + w_depth * (correction . view ray)^2 + w_chamfer * 2D chamfer(projection, mask)  optional (off)
   + w_centroid_depth * (mean correction . centroid's view ray)^2                   optional (off)
+  + w_flow * robust(projected motion t -> t+1 - the video's optical flow)            optional (off)
 
 with Adam (or VectorAdam), a cosine learning-rate schedule, a curriculum that unlocks frames in order, a divergence
 guard (a non-finite loss, or a smoothed loss that keeps rising, restores the best iterate and halves the
@@ -36,13 +37,13 @@ import numpy as np
 import torch
 
 from regularizers.arap import ARAPLoss
-from regularizers.losses import (acceleration, chromaticity_loss, laplacian_smoothness, mask_distance,
+from regularizers.losses import (acceleration, chromaticity_loss, flow_loss, laplacian_smoothness, mask_distance,
                                  multiscale_silhouette_loss, pixel_loss, prior_deviation, projected_silhouette_chamfer,
                                  ssim_loss, uniform_laplacian, velocity)
 from regularizers.perceptual import PERCEPTUAL_SPECS, parse_perceptual_spec, perceptual_from_spec
-from render.camera import Camera
+from render.camera import Camera, visible_vertices
 from render.errors import InputError
-from render.io.mesh import weld
+from render.io.mesh import vertex_normals, weld
 
 from .graph import DeformationGraph, GraphWeights, graph_weights
 from .vector_adam import VectorAdam
@@ -52,6 +53,8 @@ LONG_CLIP_FRAMES = 64
 """Clips longer than this get ``AUTO_REGULARIZED_FRAMES`` regularised-only frames per step by default."""
 AUTO_REGULARIZED_FRAMES = 16
 METRIC_SIZE = 256
+FLOW_SIZE = 512
+"""Longer side, in pixels, up to which the flow term's optical flow is computed (at most the input's own size)."""
 """Longer side, in pixels, at which the input-view fit is judged (escalation; the benchmark's size)."""
 
 
@@ -176,6 +179,16 @@ class RefineConfig:
     views, the smallest over the views), measured from ``depth_reference``: the whole object coming nearer or
     going away, which one view confuses with growing or shrinking, while parts may still move in depth
     relative to each other. Applies to the rendered frames."""
+    w_flow: float = 0.0
+    """Weight of the optical-flow term (``regularizers.losses.flow_loss``): each vertex seen in frames t and t + 1
+    should move in the image as the input video's optical flow there (``refine.flow``: DIS, trusted where forward
+    and backward flow agree, on the object in both frames), under a Cauchy loss of scale ``flow_scale_px``. It sees
+    motion inside the silhouette (parts that overlap in the view) and follows a part frame by frame beyond the
+    silhouette's basin. Applies to the consecutive pairs among the evaluated frames. Off: on the benchmark's
+    procedural cases it made the result worse at every weight tried, as the flow of their smoothly coloured parts
+    is a fraction of their true motion (docs/refinement.md, "An optical-flow term")."""
+    flow_scale_px: float = 1.0
+    """Scale of the flow term's Cauchy loss, in pixels at the refinement size."""
     depth_reference: str = "raw"
     """What the depth terms (``w_depth``, ``w_centroid_depth``) measure the correction from: ``raw`` (the
     network's frames; the static mesh with ``start=static``) or ``start`` (the optimisation's starting point,
@@ -324,6 +337,8 @@ class RefineConfig:
             raise InputError(f"pixel_kind must be 'l1' or 'chroma', got {self.pixel_kind!r}")
         if self.silhouette_kind not in ("mse", "iou"):
             raise InputError(f"silhouette_kind must be 'mse' or 'iou', got {self.silhouette_kind!r}")
+        if not (math.isfinite(self.flow_scale_px) and 0 < self.flow_scale_px <= 1000):
+            raise InputError(f"flow_scale_px must lie in (0, 1000], got {self.flow_scale_px}")
         for name, value in asdict(self).items():
             if (name.startswith(("w_", "lr")) or name == "arap_robust") and not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be finite and >= 0, got {value}")
@@ -451,7 +466,18 @@ class Refiner:
             w, h = camera.width, camera.height
             masks = _resize(view.masks, w, h)
             distance = torch.as_tensor(mask_distance(masks)) if self.config.w_chamfer > 0 else None
-            out.append((camera, torch.as_tensor(_resize(view.frames, w, h)), torch.as_tensor(masks), distance))
+            frames = _resize(view.frames, w, h)
+            flow = None
+            if self.config.w_flow > 0:
+                from .flow import resized_flow, video_flow
+
+                # at the input's own size (up to FLOW_SIZE): the flow of 256-pixel frames, brought to 128, is about
+                # 30% nearer the true image motion than the flow of the 128-pixel frames
+                size = min(FLOW_SIZE, max(view.frames.shape[1:3])) / max(view.frames.shape[1:3])
+                fw, fh = max(8, round(view.frames.shape[2] * size)), max(8, round(view.frames.shape[1] * size))
+                found = resized_flow(video_flow(_resize(view.frames, fw, fh), _resize(view.masks, fw, fh)), w, h)
+                flow = (torch.as_tensor(found.flow), torch.as_tensor(found.valid))
+            out.append((camera, torch.as_tensor(frames), torch.as_tensor(masks), distance, flow))
         sizes = {(c.width, c.height) for c, *_ in out}
         if len(sizes) > 1:
             raise InputError(f"input views must share an aspect ratio, got sizes {sorted(sizes)}")
@@ -693,12 +719,26 @@ class Refiner:
                 out[chunk] = model(raw_t[ids], ids).numpy()
         return out
 
+    def _flow_term(self, frames: torch.Tensor, ids: np.ndarray, pairs: torch.Tensor, targets) -> torch.Tensor:
+        """:func:`regularizers.losses.flow_loss` over the pairs (i, i + 1) of consecutive frames among ``frames``
+        [F, W, 3] (frame numbers ``ids``), averaged over the views that carry a flow."""
+        values = []
+        for camera, _, _, _, flow in targets:
+            if flow is None:
+                continue
+            visible = _visible_pairs(frames, self.weld.faces, camera, pairs)
+            uv_a, _ = camera.project(frames[pairs])
+            uv_b, _ = camera.project(frames[pairs + 1])
+            at = torch.as_tensor(ids)[pairs]
+            values.append(flow_loss(uv_a, uv_b, flow[0][at], flow[1][at], visible, self.config.flow_scale_px))
+        return torch.stack(values).mean() if values else frames.sum() * 0
+
     def _weights(self) -> dict[str, float]:
         c = self.config
         return {"silhouette": c.w_silhouette, "perceptual": c.w_perceptual, "pixel": c.w_pixel, "ssim": c.w_ssim,
                 "arap": c.w_arap, "arap_temporal": c.w_arap_temporal, "velocity": c.w_velocity,
                 "acceleration": c.w_acceleration, "laplacian": c.w_laplacian, "prior": c.w_prior,
-                "depth": c.w_depth, "centroid_depth": c.w_centroid_depth, "chamfer": c.w_chamfer}
+                "depth": c.w_depth, "centroid_depth": c.w_centroid_depth, "chamfer": c.w_chamfer, "flow": c.w_flow}
 
     def _loss_terms(self, model: DeformationGraph, raw: torch.Tensor, batch: np.ndarray, targets, num_frames: int,
                     regularized: np.ndarray | None = None, depth_ref: torch.Tensor | None = None):
@@ -721,7 +761,7 @@ class Refiner:
         if targets:
             sil, perc, pix, ssim, chamfer = [], [], [], [], []
             bt = torch.as_tensor(batch)
-            for camera, rgb_target, mask_target, distance in targets:
+            for camera, rgb_target, mask_target, distance, _ in targets:
                 out = self.renderer.render(current if self._index is None else current[:, self._index], [camera])
                 rgb, alpha = out.rgb[:, 0], out.alpha[:, 0]
                 sil.append(multiscale_silhouette_loss(alpha, mask_target[bt], self._sigmas, cfg.silhouette_kind))
@@ -745,9 +785,11 @@ class Refiner:
             for name, values in (("perceptual", perc), ("pixel", pix), ("ssim", ssim), ("chamfer", chamfer)):
                 if values:
                     terms[name] = torch.stack(values).mean()
+        consecutive = torch.as_tensor(np.flatnonzero(np.diff(ids) == 1))
+        if targets and w["flow"] > 0 and len(consecutive):
+            terms["flow"] = self._flow_term(frames, ids, consecutive, targets)
         if w["arap"] > 0:
             terms["arap"] = self.arap(reg)
-        consecutive = torch.as_tensor(np.flatnonzero(np.diff(ids) == 1))
         if w["arap_temporal"] > 0 and len(consecutive):
             # only pairs of frames t, t + 1 (the evaluated frames can have gaps)
             terms["arap_temporal"] = self.arap(frames, against="previous", pairs=consecutive)
@@ -760,6 +802,19 @@ class Refiner:
         if w["prior"] > 0:
             terms["prior"] = prior_deviation(reg, reg_raw)
         return terms
+
+
+def _visible_pairs(frames: torch.Tensor, faces: np.ndarray, camera: Camera, pairs: torch.Tensor) -> torch.Tensor:
+    """Which vertices ``camera`` sees in both frames of each pair (i, i + 1) of ``frames`` [F, V, 3] (indices
+    ``pairs`` [P] into them) -> bool [P, V]; no gradients."""
+    seen = {}
+    with torch.no_grad():
+        for i in sorted({int(j) for j in pairs} | {int(j) + 1 for j in pairs}):
+            points = frames[i].double().numpy()
+            uv, depth = (x.numpy() for x in camera.project(frames[i].double()))
+            seen[i] = visible_vertices(points, vertex_normals(points, faces), uv, depth, camera.position, camera.width,
+                                       camera.height)
+    return torch.as_tensor(np.stack([seen[int(j)] & seen[int(j) + 1] for j in pairs]))
 
 
 def _along_rays(correction: torch.Tensor, points: torch.Tensor, cameras: list[Camera]) -> torch.Tensor:

@@ -238,3 +238,27 @@ class PriorDeviation(torch.nn.Module):
 
     def forward(self, vertices: torch.Tensor) -> torch.Tensor:
         return prior_deviation(vertices, self.prior.to(vertices.dtype))
+
+
+def flow_loss(uv_a: torch.Tensor, uv_b: torch.Tensor, flow: torch.Tensor, valid: torch.Tensor, visible: torch.Tensor,
+              scale: float = 1.0) -> torch.Tensor:
+    """Robust distance of the projected vertices' motion from the video's optical flow.
+
+    Each vertex's motion from frame a to frame b (``uv_b - uv_a``, pixels) is compared with the flow read at its
+    position in frame a (bilinearly; the position where it is read carries no gradient), under a Cauchy loss of
+    scale ``scale`` pixels: log(1 + |r|^2 / scale^2). Vertices count with weight ``visible`` (seen in both frames)
+    times the flow's ``valid`` at their position; the result is the weighted mean (zero when nothing counts).
+
+    Shape: uv_a, uv_b [P, V, 2] (u = column, v = row, pixel centres at +0.5); flow [P, H, W, 2]; valid [P, H, W];
+    visible [P, V] -> scalar."""
+    p, h, w = valid.shape
+    with torch.no_grad():
+        where = uv_a.detach()
+        grid = torch.stack([where[..., 0] / w * 2 - 1, where[..., 1] / h * 2 - 1], -1)[:, :, None].to(flow.dtype)
+        sampled = torch.nn.functional.grid_sample(torch.cat([flow, valid[..., None]], -1).permute(0, 3, 1, 2), grid,
+                                                  mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = sampled[..., 0].permute(0, 2, 1).to(uv_a.dtype)  # [P, V, 3]
+        weight = sampled[..., 2].clamp(0, 1) * visible.to(uv_a.dtype)
+    r = uv_b - uv_a - sampled[..., :2]
+    cost = torch.log1p((r ** 2).sum(-1) / scale ** 2)
+    return (cost * weight).sum() / weight.sum().clamp_min(1.0)

@@ -141,6 +141,26 @@ def default_camera(width: int = DEFAULT_SIZE, height: int = DEFAULT_SIZE) -> Cam
     return Camera(position=(0.0, 0.0, DEFAULT_DISTANCE), width=width, height=height)
 
 
+def visible_vertices(points: np.ndarray, normals: np.ndarray, uv: np.ndarray, depth: np.ndarray, position,
+                     width: int, height: int, margin: float = 0.0, facing: float = 0.0, slack: float = 0.03,
+                     cell: int = 2) -> np.ndarray:
+    """Which ``points`` [V, 3] a camera at ``position`` sees, from their projections ``uv`` [V, 2] (pixels) and
+    ``depth`` [V] in a ``width`` x ``height`` image: facing it (normal . direction to the camera above ``facing``
+    times that distance), at least ``margin`` pixels inside the image, in front of it, and within ``slack`` of the
+    nearest projected point's depth in their ``cell`` x ``cell``-pixel cell (a z-buffer of the points themselves:
+    a point far behind the surface nearest the camera is hidden). -> bool [V]."""
+    to_cam = np.asarray(position) - points
+    front = (normals * to_cam).sum(1) > facing * np.linalg.norm(to_cam, axis=1)
+    inside = ((uv[:, 0] >= margin) & (uv[:, 0] < width - margin) & (uv[:, 1] >= margin) & (uv[:, 1] < height - margin)
+              & (depth > 0))
+    cw, ch = (width + cell - 1) // cell, (height + cell - 1) // cell
+    cells = (np.clip(np.floor(uv[:, 1] / cell), 0, ch - 1).astype(np.int64) * cw
+             + np.clip(np.floor(uv[:, 0] / cell), 0, cw - 1).astype(np.int64))
+    nearest = np.full(cw * ch, np.inf)
+    np.minimum.at(nearest, cells[inside], depth[inside])
+    return front & inside & (depth < nearest[cells] + slack)
+
+
 def orthogonal_views(camera: Camera) -> list[Camera]:
     """The input camera followed by the three other orthogonal views about its up axis.
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from render.camera import Camera, default_camera, load_cameras, orthogonal_views, save_cameras
+from render.camera import Camera, default_camera, load_cameras, orthogonal_views, save_cameras, visible_vertices
 from render.errors import CameraError
 
 
@@ -75,3 +75,25 @@ def test_transformed_follows_the_world():
     moved = cam.transformed(0.5, (1, 0, 0))
     p = torch.tensor([[0.2, 0.1, 0.3]], dtype=torch.float64)
     np.testing.assert_allclose(cam.project(p)[0], moved.project(0.5 * p + torch.tensor([1.0, 0, 0], dtype=torch.float64))[0])
+
+
+def test_visible_vertices_of_a_sphere_are_its_near_half():
+    """From +Z the sphere's near cap is seen, its far half is not (facing), and a point hidden behind the near
+    surface along the same ray fails the z-buffer even when it faces the camera."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(3, radius=0.3)
+    v = np.asarray(sphere.vertices, np.float64)
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    hidden = np.array([[0.0, 0.0, -0.1]])  # inside the sphere, facing +Z, behind its near pole
+    points, normals = np.concatenate([v, hidden]), np.concatenate([n, [[0.0, 0.0, 1.0]]])
+    cam = default_camera(64, 64)
+    uv, depth = (x.numpy() for x in cam.project(torch.as_tensor(points)))
+    seen = visible_vertices(points, normals, uv, depth, cam.position, 64, 64)
+    assert seen[:-1][v[:, 2] > 0.25].all() and not seen[:-1][v[:, 2] < 0].any()
+    assert seen[:-1][v[:, 2] > 0.1].mean() > 0.7  # steeper parts: a cell can span more than the slack of depths
+    assert not seen[-1]
+    # a margin keeps points near the image's border out; facing 0.3 drops grazing points
+    assert visible_vertices(points, normals, uv, depth, cam.position, 64, 64, margin=40).sum() == 0
+    grazing = visible_vertices(points, normals, uv, depth, cam.position, 64, 64, facing=0.3)
+    assert grazing.sum() < seen.sum() and not (grazing & ~seen).any()

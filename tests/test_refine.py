@@ -183,7 +183,7 @@ def test_keyframed_graph_interpolates_and_gradchecks():
 
 @pytest.mark.parametrize("options", [{}, {"keyframe_every": 2}, {"optimizer": "vector_adam"}, {"w_chamfer": 1.0, "w_depth": 1.0},
                                      {"w_centroid_depth": 10.0}, {"w_pixel": 1.0, "pixel_kind": "chroma"},
-                                     {"w_pixel": 1.0, "color_boundary": True}])
+                                     {"w_pixel": 1.0, "color_boundary": True}, {"w_flow": 0.1}])
 def test_refine_recovers_translated_frames(options, monkeypatch):
     """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
     (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms)."""
@@ -208,7 +208,8 @@ def test_refine_recovers_translated_frames(options, monkeypatch):
     assert after < 0.4 * before, (before, after)
     assert np.array_equal(result.vertices[0], v)  # frame 0 stays the reference
     assert len(result.history) == 40 and all(np.isfinite(h["total"]) for h in result.history)
-    terms = {"chamfer", "depth"} if "w_chamfer" in options else {"pixel"} if "w_pixel" in options else set()
+    terms = ({"chamfer", "depth"} if "w_chamfer" in options else {"pixel"} if "w_pixel" in options
+             else {"flow"} if "w_flow" in options else set())
     assert terms <= result.history[0].keys()  # the optional terms are really evaluated
 
 
@@ -680,3 +681,26 @@ def test_depth_reference_start_measures_from_the_rigid_fit_not_the_raw_frames():
     assert first["raw"] > 1e-4 and first["start"] == pytest.approx(0.0, abs=1e-10), first
     with pytest.raises(InputError, match="depth_reference"):
         RefineConfig(depth_reference="rest")
+
+
+def test_the_flow_term_reads_each_pairs_own_flow_and_pulls_along_it():
+    """Refiner._flow_term on a static sphere: a flow of +2 pixels (u, to the right) given for the pair of frames 1 -> 2
+    only pulls frame 2 to the right and frame 1 to the left, leaves the pair 0 -> 1 (zero flow) without a pull, and a
+    frame 2 moved by those 2 pixels costs less."""
+    v, f, c = _sphere(2)
+    refiner = Refiner(v, f, c, RefineConfig(w_flow=1.0, size=48))
+    cam = default_camera(48, 48)
+    flow = torch.zeros(2, 48, 48, 2)
+    flow[1, ..., 0] = 2.0
+    targets = [(cam, None, None, None, (flow, torch.ones(2, 48, 48)))]
+    ids, pairs = np.array([0, 1, 2]), torch.tensor([0, 1])
+    frames = torch.as_tensor(np.stack([v, v, v])).requires_grad_(True)
+    loss = refiner._flow_term(frames, ids, pairs, targets)
+    loss.backward()
+    gx = frames.grad[..., 0].sum(1)  # the camera looks along -Z from +Z: u grows with x
+    assert gx[2] < 0 < gx[1] and abs(gx[0]) < 1e-6 * abs(gx[2])
+    # 2 pixels at the sphere's depth, in world units along x
+    depth = float(cam.position[2]) - v[:, 2].mean()
+    shift = 2.0 * depth / cam.focal_px
+    moved = torch.as_tensor(np.stack([v, v, v + [shift, 0.0, 0.0]]))
+    assert refiner._flow_term(moved, ids, pairs, targets) < 0.2 * loss.detach()

@@ -1,5 +1,7 @@
 """regularizers/: ARAP with cotangent weights and Procrustes rotations, image and smoothness losses, LPIPS loading."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -522,3 +524,81 @@ def test_large_batches_of_rotations_are_split_over_threads_bitwise(monkeypatch):
         assert arap._svd_pool[0] == first[0] + 1 and arap._svd_pool[2] is not first[2]
     finally:
         torch.set_num_threads(threads)
+
+
+def test_flow_loss_matches_a_naive_version_and_gradchecks():
+    """The flow term against a per-vertex loop (bilinear read of flow and validity at the frame-a projection,
+    Cauchy cost, weighted mean), zero where the motion is the flow, and gradchecked in both frames' positions."""
+    from regularizers.losses import flow_loss
+
+    g = torch.Generator().manual_seed(3)
+    p, h, w, v = 2, 12, 16, 7
+    flow = torch.randn(p, h, w, 2, dtype=torch.float64, generator=g)
+    valid = (torch.rand(p, h, w, generator=g) > 0.2).double()
+    visible = torch.rand(p, v, generator=g) > 0.3
+    uv_a = torch.rand(p, v, 2, dtype=torch.float64, generator=g) * torch.tensor([w - 2.0, h - 2.0]) + 1
+    uv_b = uv_a + torch.randn(p, v, 2, dtype=torch.float64, generator=g)
+
+    def read(field, i, u, vv):  # bilinear, pixel centres at +0.5, zero outside
+        x, y = u - 0.5, vv - 0.5
+        x0, y0 = math.floor(x), math.floor(y)
+        out = 0.0
+        for dx in (0, 1):
+            for dy in (0, 1):
+                xi, yi = x0 + dx, y0 + dy
+                if 0 <= xi < w and 0 <= yi < h:
+                    out = out + field[i, yi, xi] * (1 - abs(x - xi)) * (1 - abs(y - yi))
+        return out
+
+    num = den = 0.0
+    for i in range(p):
+        for j in range(v):
+            u, vv = float(uv_a[i, j, 0]), float(uv_a[i, j, 1])
+            weight = min(max(float(read(valid, i, u, vv)), 0.0), 1.0) * float(visible[i, j])
+            r = uv_b[i, j] - uv_a[i, j] - read(flow, i, u, vv)
+            num += weight * math.log1p(float((r ** 2).sum()) / 0.5 ** 2)
+            den += weight
+    loss = flow_loss(uv_a, uv_b, flow, valid, visible, scale=0.5)
+    assert loss.item() == pytest.approx(num / den, rel=1e-10)
+
+    # motion equal to the flow read at each vertex: zero
+    exact = uv_a.clone()
+    exact_b = exact + torch.stack([torch.stack([torch.as_tensor(read(flow, i, float(exact[i, j, 0]), float(exact[i, j, 1])))
+                                                for j in range(v)]) for i in range(p)])
+    assert flow_loss(exact, exact_b, flow, valid, visible).item() == pytest.approx(0.0, abs=1e-12)
+    # nothing visible: zero, and no error
+    assert flow_loss(uv_a, uv_b, flow, valid, torch.zeros(p, v, dtype=torch.bool)).item() == 0.0
+
+    # the read position carries no gradient by design, so frame a's positions are checked on a uniform flow and
+    # validity (where moving the read position changes nothing) and frame b's on the random ones
+    fn = lambda b: flow_loss(uv_a, b, flow, valid, visible, scale=0.5)
+    assert torch.autograd.gradcheck(fn, (uv_b.clone().requires_grad_(True),))
+    uniform, ones = torch.full_like(flow, 0.7), torch.full_like(valid, 0.8)
+    fn = lambda a, b: flow_loss(a, b, uniform, ones, visible, scale=0.5)
+    assert torch.autograd.gradcheck(fn, (uv_a.clone().requires_grad_(True), uv_b.clone().requires_grad_(True)))
+
+
+def test_video_flow_follows_a_shifted_texture_and_trusts_only_the_object():
+    from refine.flow import resized_flow, video_flow
+    from render.errors import InputError
+
+    rng = np.random.default_rng(0)
+    texture = np.kron(rng.random((24, 24, 3)), np.ones((3, 3, 1))).astype(np.float32)  # 72 x 72, 3-pixel blocks
+    frames = np.stack([texture[4:68, 4:68], texture[3:67, 2:66]])  # the second moved by (+2, +1) pixels
+    masks = np.zeros((2, 64, 64), np.float32)
+    masks[:, 10:54, 10:54] = 1
+    found = video_flow(frames, masks)
+    assert found.flow.shape == (1, 64, 64, 2) and found.valid.shape == (1, 64, 64)
+    trusted = found.valid[0] > 0.5
+    assert trusted.sum() > 0.7 * 40 * 40 and not trusted[:8].any() and not trusted[:, 56:].any()
+    assert np.allclose(np.median(found.flow[0][trusted], axis=0), [2.0, 1.0], atol=0.1)
+    with pytest.raises(InputError):
+        video_flow(frames[..., :2], masks)
+
+    # brought to half the size: half the pixels of motion, the mean over the trusted pixels, and their share
+    half = resized_flow(found, 32, 32)
+    assert half.flow.shape == (1, 32, 32, 2)
+    assert np.allclose(np.median(half.flow[0][half.valid[0] > 0.99], axis=0), [1.0, 0.5], atol=0.05)
+    block = found.valid[0, 8:10, 8:10]  # the pixels of the half-size pixel (4, 4), the mask's corner
+    assert half.valid[0, 4, 4] == pytest.approx(block.mean())
+    assert not half.valid[0, :4].any()
