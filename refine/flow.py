@@ -20,6 +20,10 @@ import numpy as np
 from render.errors import InputError
 
 
+MIN_SIDE = 16
+"""Shortest frame side the flow is computed at."""
+
+
 @dataclass(frozen=True)
 class VideoFlow:
     """flow [T - 1, H, W, 2]: pixel (x, y) of frame t moves by flow[t, y, x] = (du, dv) to frame t + 1 (u = column,
@@ -33,7 +37,7 @@ def video_flow(frames: np.ndarray, masks: np.ndarray, consistency_px: float = 0.
     """Flow between consecutive ``frames`` [T, H, W, 3] in [0, 1] with their foreground ``masks`` [T, H, W];
     trusted where forward and backward flow agree within ``consistency_px`` and the masks, shrunk by ``border_px``,
     cover both ends (near the outline the flow is smoothed with the plain background's, and the silhouette term
-    already holds the outline)."""
+    already holds the outline). Both distances are in pixels of these frames."""
     import cv2
 
     frames = np.asarray(frames, np.float32)
@@ -42,8 +46,8 @@ def video_flow(frames: np.ndarray, masks: np.ndarray, consistency_px: float = 0.
         raise InputError(f"optical flow needs frames [T, H, W, 3] and masks [T, H, W], got {tuple(frames.shape)} and "
                          f"{tuple(masks.shape)}")
     t, h, w = frames.shape[:3]
-    if min(h, w) < 8:
-        raise InputError(f"optical flow needs frames of at least 8x8 pixels, got {w}x{h}")
+    if min(h, w) < MIN_SIDE:  # (OpenCV's DIS fails or crashes on smaller sides)
+        raise InputError(f"optical flow needs frames of at least {MIN_SIDE}x{MIN_SIDE} pixels, got {w}x{h}")
     grey = [cv2.cvtColor(np.round(np.clip(np.nan_to_num(f), 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
             for f in frames]
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
@@ -56,13 +60,15 @@ def video_flow(frames: np.ndarray, masks: np.ndarray, consistency_px: float = 0.
     for i in range(t - 1):
         forward = dis.calc(grey[i], grey[i + 1], None)
         backward = dis.calc(grey[i + 1], grey[i], None)
+        finite = np.isfinite(forward).all(-1)
+        forward, backward = np.nan_to_num(forward), np.nan_to_num(backward)
         mx, my = xs + forward[..., 0], ys + forward[..., 1]
         back = cv2.remap(backward, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         covered = cv2.remap(masks[i + 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         agree = np.linalg.norm(forward + back, axis=-1) < consistency_px
         inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
         flow[i] = forward
-        valid[i] = (agree & inside & (masks[i] > 0.5) & (covered > 0.5)).astype(np.float32)
+        valid[i] = (finite & agree & inside & (masks[i] > 0.5) & (covered > 0.5)).astype(np.float32)
     return VideoFlow(flow, valid)
 
 

@@ -53,9 +53,9 @@ LONG_CLIP_FRAMES = 64
 """Clips longer than this get ``AUTO_REGULARIZED_FRAMES`` regularised-only frames per step by default."""
 AUTO_REGULARIZED_FRAMES = 16
 METRIC_SIZE = 256
+"""Longer side, in pixels, at which the input-view fit is judged (escalation; the benchmark's size)."""
 FLOW_SIZE = 512
 """Longer side, in pixels, up to which the flow term's optical flow is computed (at most the input's own size)."""
-"""Longer side, in pixels, at which the input-view fit is judged (escalation; the benchmark's size)."""
 
 
 def _set_deterministic(mode: bool, warn_only: bool) -> None:
@@ -469,12 +469,13 @@ class Refiner:
             frames = _resize(view.frames, w, h)
             flow = None
             if self.config.w_flow > 0:
-                from .flow import resized_flow, video_flow
+                from .flow import MIN_SIDE, resized_flow, video_flow
 
                 # at the input's own size (up to FLOW_SIZE): the flow of 256-pixel frames, brought to 128, is about
                 # 30% nearer the true image motion than the flow of the 128-pixel frames
                 size = min(FLOW_SIZE, max(view.frames.shape[1:3])) / max(view.frames.shape[1:3])
-                fw, fh = max(8, round(view.frames.shape[2] * size)), max(8, round(view.frames.shape[1] * size))
+                fw, fh = (max(MIN_SIDE, round(view.frames.shape[2] * size)),
+                          max(MIN_SIDE, round(view.frames.shape[1] * size)))
                 found = resized_flow(video_flow(_resize(view.frames, fw, fh), _resize(view.masks, fw, fh)), w, h)
                 flow = (torch.as_tensor(found.flow), torch.as_tensor(found.valid))
             out.append((camera, torch.as_tensor(frames), torch.as_tensor(masks), distance, flow))

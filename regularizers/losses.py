@@ -245,20 +245,26 @@ def flow_loss(uv_a: torch.Tensor, uv_b: torch.Tensor, flow: torch.Tensor, valid:
     """Robust distance of the projected vertices' motion from the video's optical flow.
 
     Each vertex's motion from frame a to frame b (``uv_b - uv_a``, pixels) is compared with the flow read at its
-    position in frame a (bilinearly; the position where it is read carries no gradient), under a Cauchy loss of
-    scale ``scale`` pixels: log(1 + |r|^2 / scale^2). Vertices count with weight ``visible`` (seen in both frames)
-    times the flow's ``valid`` at their position; the result is the weighted mean (zero when nothing counts).
+    position in frame a (the position where it is read carries no gradient), under a Cauchy loss of scale ``scale``
+    pixels: log(1 + |r|^2 / scale^2). The read is the bilinear mean of the trusted pixels only (the flow weighted by
+    ``valid``, over the weights), so that a vertex beside untrusted pixels, or the image's border, is not pulled
+    towards their flow. Vertices count with weight ``visible`` (seen in both frames) times the bilinear share of
+    trusted pixels at their position; the result is the weighted mean (zero when nothing counts).
 
-    Shape: uv_a, uv_b [P, V, 2] (u = column, v = row, pixel centres at +0.5); flow [P, H, W, 2]; valid [P, H, W];
-    visible [P, V] -> scalar."""
+    Shape: uv_a, uv_b [P, V, 2] (u = column, v = row, pixel centres at +0.5); flow [P, H, W, 2]; valid [P, H, W] in
+    [0, 1]; visible [P, V] -> scalar."""
     p, h, w = valid.shape
     with torch.no_grad():
         where = uv_a.detach()
         grid = torch.stack([where[..., 0] / w * 2 - 1, where[..., 1] / h * 2 - 1], -1)[:, :, None].to(flow.dtype)
-        sampled = torch.nn.functional.grid_sample(torch.cat([flow, valid[..., None]], -1).permute(0, 3, 1, 2), grid,
+        trusted = valid.clamp(0, 1)[..., None]
+        sampled = torch.nn.functional.grid_sample(torch.cat([flow * trusted, trusted], -1).permute(0, 3, 1, 2), grid,
                                                   mode="bilinear", padding_mode="zeros", align_corners=False)
         sampled = sampled[..., 0].permute(0, 2, 1).to(uv_a.dtype)  # [P, V, 3]
-        weight = sampled[..., 2].clamp(0, 1) * visible.to(uv_a.dtype)
-    r = uv_b - uv_a - sampled[..., :2]
+        share = sampled[..., 2]
+        read = sampled[..., :2] / share.clamp_min(1e-12)[..., None]
+        weight = share * visible.to(uv_a.dtype)
+    r = uv_b - uv_a - read
     cost = torch.log1p((r ** 2).sum(-1) / scale ** 2)
-    return (cost * weight).sum() / weight.sum().clamp_min(1.0)
+    total = weight.sum()
+    return (cost * weight).sum() / total.clamp_min(1e-12)

@@ -151,6 +151,7 @@ def visible_vertices(points: np.ndarray, normals: np.ndarray, uv: np.ndarray, de
     a point far behind the surface nearest the camera is hidden). -> bool [V]."""
     to_cam = np.asarray(position) - points
     front = (normals * to_cam).sum(1) > facing * np.linalg.norm(to_cam, axis=1)
+    uv = np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)  # a point that projects nowhere is outside
     inside = ((uv[:, 0] >= margin) & (uv[:, 0] < width - margin) & (uv[:, 1] >= margin) & (uv[:, 1] < height - margin)
               & (depth > 0))
     cw, ch = (width + cell - 1) // cell, (height + cell - 1) // cell

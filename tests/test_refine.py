@@ -186,7 +186,8 @@ def test_keyframed_graph_interpolates_and_gradchecks():
                                      {"w_pixel": 1.0, "color_boundary": True}, {"w_flow": 0.1}])
 def test_refine_recovers_translated_frames(options, monkeypatch):
     """Ground truth moves the sphere; raw is static; refinement against the silhouette recovers the motion
-    (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms)."""
+    (per-frame or keyframed corrections, Adam or VectorAdam, with the chamfer and depth terms, the pixel term, the
+    flow term)."""
     v, f, c = _sphere(2)
     gt = np.stack([v, v + [0.06, 0.0, 0.0], v + [0.0, -0.06, 0.0]]).astype(np.float32)
     cam = default_camera(48, 48)
@@ -474,7 +475,8 @@ def test_regularized_frames_reach_frames_outside_the_batch():
     auto = RefineConfig()  # -1: 16 extra frames on long clips only
     assert auto.extra_frames(32) == 0 and auto.extra_frames(160) == 16 and RefineConfig(regularized_frames=3).extra_frames(160) == 3
     assert RefineConfig(regularized_frames=1000).extra_frames(10) == 6  # at most the frames outside a batch of 4
-    for bad in ({"keyframe_every": 2.5}, {"regularized_frames": 1.5}, {"iters": True}):
+    for bad in ({"keyframe_every": 2.5}, {"regularized_frames": 1.5}, {"iters": True}, {"flow_scale_px": 0.0},
+                {"flow_scale_px": float("nan")}, {"w_flow": -1.0}):
         with pytest.raises(InputError):
             RefineConfig(**bad)
 
@@ -684,16 +686,16 @@ def test_depth_reference_start_measures_from_the_rigid_fit_not_the_raw_frames():
 
 
 def test_the_flow_term_reads_each_pairs_own_flow_and_pulls_along_it():
-    """Refiner._flow_term on a static sphere: a flow of +2 pixels (u, to the right) given for the pair of frames 1 -> 2
-    only pulls frame 2 to the right and frame 1 to the left, leaves the pair 0 -> 1 (zero flow) without a pull, and a
-    frame 2 moved by those 2 pixels costs less."""
+    """Refiner._flow_term on a static sphere given as frames 3, 4, 5: a flow of +2 pixels (u, to the right) for the
+    pair of frames 4 -> 5 only pulls frame 5 to the right and frame 4 to the left, leaves the pair 3 -> 4 (zero flow)
+    without a pull, and a frame 5 moved by those 2 pixels costs less."""
     v, f, c = _sphere(2)
     refiner = Refiner(v, f, c, RefineConfig(w_flow=1.0, size=48))
     cam = default_camera(48, 48)
-    flow = torch.zeros(2, 48, 48, 2)
-    flow[1, ..., 0] = 2.0
-    targets = [(cam, None, None, None, (flow, torch.ones(2, 48, 48)))]
-    ids, pairs = np.array([0, 1, 2]), torch.tensor([0, 1])
+    flow = torch.zeros(6, 48, 48, 2)  # pairs 0 -> 1, ..., 5 -> 6; the frames given are 3, 4, 5
+    flow[4, ..., 0] = 2.0
+    targets = [(cam, None, None, None, (flow, torch.ones(6, 48, 48)))]
+    ids, pairs = np.array([3, 4, 5]), torch.tensor([0, 1])
     frames = torch.as_tensor(np.stack([v, v, v])).requires_grad_(True)
     loss = refiner._flow_term(frames, ids, pairs, targets)
     loss.backward()

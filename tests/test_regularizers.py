@@ -527,78 +527,101 @@ def test_large_batches_of_rotations_are_split_over_threads_bitwise(monkeypatch):
 
 
 def test_flow_loss_matches_a_naive_version_and_gradchecks():
-    """The flow term against a per-vertex loop (bilinear read of flow and validity at the frame-a projection,
-    Cauchy cost, weighted mean), zero where the motion is the flow, and gradchecked in both frames' positions."""
+    """The flow term against a per-vertex loop (the bilinear mean of the trusted pixels' flow at the frame-a
+    projection, zero outside the image; Cauchy cost; weighted mean), zero where the motion is the flow, and
+    gradchecked in both frames' positions."""
     from regularizers.losses import flow_loss
 
     g = torch.Generator().manual_seed(3)
-    p, h, w, v = 2, 12, 16, 7
+    p, h, w, v = 2, 12, 16, 9
     flow = torch.randn(p, h, w, 2, dtype=torch.float64, generator=g)
     valid = (torch.rand(p, h, w, generator=g) > 0.2).double()
-    visible = torch.rand(p, v, generator=g) > 0.3
-    uv_a = torch.rand(p, v, 2, dtype=torch.float64, generator=g) * torch.tensor([w - 2.0, h - 2.0]) + 1
+    visible = torch.rand(p, v, generator=g) > 0.2
+    uv_a = torch.rand(p, v, 2, dtype=torch.float64, generator=g) * torch.tensor([w + 1.0, h + 1.0]) - 0.5  # some at the border
     uv_b = uv_a + torch.randn(p, v, 2, dtype=torch.float64, generator=g)
 
-    def read(field, i, u, vv):  # bilinear, pixel centres at +0.5, zero outside
+    def read(i, u, vv):  # (flow, share): bilinear over the trusted pixels, pixel centres at +0.5, zero outside
         x, y = u - 0.5, vv - 0.5
         x0, y0 = math.floor(x), math.floor(y)
-        out = 0.0
+        num, share = torch.zeros(2, dtype=torch.float64), 0.0
         for dx in (0, 1):
             for dy in (0, 1):
                 xi, yi = x0 + dx, y0 + dy
                 if 0 <= xi < w and 0 <= yi < h:
-                    out = out + field[i, yi, xi] * (1 - abs(x - xi)) * (1 - abs(y - yi))
-        return out
+                    b = (1 - abs(x - xi)) * (1 - abs(y - yi)) * float(valid[i, yi, xi])
+                    num, share = num + b * flow[i, yi, xi], share + b
+        return (num / share if share > 0 else num), share
 
     num = den = 0.0
     for i in range(p):
         for j in range(v):
-            u, vv = float(uv_a[i, j, 0]), float(uv_a[i, j, 1])
-            weight = min(max(float(read(valid, i, u, vv)), 0.0), 1.0) * float(visible[i, j])
-            r = uv_b[i, j] - uv_a[i, j] - read(flow, i, u, vv)
+            f, share = read(i, float(uv_a[i, j, 0]), float(uv_a[i, j, 1]))
+            weight = share * float(visible[i, j])
+            r = uv_b[i, j] - uv_a[i, j] - f
             num += weight * math.log1p(float((r ** 2).sum()) / 0.5 ** 2)
             den += weight
     loss = flow_loss(uv_a, uv_b, flow, valid, visible, scale=0.5)
     assert loss.item() == pytest.approx(num / den, rel=1e-10)
 
+    # the read is a mean of trusted pixels only: a uniform flow is read as itself beside untrusted ones
+    half = valid.clone()
+    half[:, :, : w // 2] = 0
+    uniform = torch.full_like(flow, 1.5)
+    inner = uv_a.clone()
+    inner[..., 0] = w / 2 + 0.2  # within a pixel of the untrusted half
+    inner[..., 1] = h / 2
+    assert flow_loss(inner, inner + 1.5, uniform * half[..., None] - 7 * (1 - half[..., None]), half,
+                     visible).item() == pytest.approx(0.0, abs=1e-12)
     # motion equal to the flow read at each vertex: zero
-    exact = uv_a.clone()
-    exact_b = exact + torch.stack([torch.stack([torch.as_tensor(read(flow, i, float(exact[i, j, 0]), float(exact[i, j, 1])))
-                                                for j in range(v)]) for i in range(p)])
-    assert flow_loss(exact, exact_b, flow, valid, visible).item() == pytest.approx(0.0, abs=1e-12)
+    exact_b = uv_a + torch.stack([torch.stack([read(i, float(uv_a[i, j, 0]), float(uv_a[i, j, 1]))[0]
+                                               for j in range(v)]) for i in range(p)])
+    assert flow_loss(uv_a, exact_b, flow, valid, visible).item() == pytest.approx(0.0, abs=1e-12)
     # nothing visible: zero, and no error
     assert flow_loss(uv_a, uv_b, flow, valid, torch.zeros(p, v, dtype=torch.bool)).item() == 0.0
 
     # the read position carries no gradient by design, so frame a's positions are checked on a uniform flow and
     # validity (where moving the read position changes nothing) and frame b's on the random ones
-    fn = lambda b: flow_loss(uv_a, b, flow, valid, visible, scale=0.5)
+    inside = uv_a.clamp(1, min(w, h) - 1)
+    fn = lambda b: flow_loss(inside, b, flow, valid, visible, scale=0.5)
     assert torch.autograd.gradcheck(fn, (uv_b.clone().requires_grad_(True),))
     uniform, ones = torch.full_like(flow, 0.7), torch.full_like(valid, 0.8)
     fn = lambda a, b: flow_loss(a, b, uniform, ones, visible, scale=0.5)
-    assert torch.autograd.gradcheck(fn, (uv_a.clone().requires_grad_(True), uv_b.clone().requires_grad_(True)))
+    assert torch.autograd.gradcheck(fn, (inside.clone().requires_grad_(True), uv_b.clone().requires_grad_(True)))
 
 
 def test_video_flow_follows_a_shifted_texture_and_trusts_only_the_object():
+    """DIS flow of a texture moved by (+2, +1) pixels: read back inside the object; untrusted on the background, in
+    the border band of the shrunk mask, and where forward and backward flow disagree; brought to a smaller,
+    non-square size with each axis scaled."""
     from refine.flow import resized_flow, video_flow
     from render.errors import InputError
 
     rng = np.random.default_rng(0)
-    texture = np.kron(rng.random((24, 24, 3)), np.ones((3, 3, 1))).astype(np.float32)  # 72 x 72, 3-pixel blocks
-    frames = np.stack([texture[4:68, 4:68], texture[3:67, 2:66]])  # the second moved by (+2, +1) pixels
-    masks = np.zeros((2, 64, 64), np.float32)
-    masks[:, 10:54, 10:54] = 1
+    texture = np.kron(rng.random((28, 28, 3)), np.ones((3, 3, 1))).astype(np.float32)  # 84 x 84, 3-pixel blocks
+    frames = np.stack([texture[4:52, 4:68], texture[3:51, 2:66]])  # 48 x 64; the second moved by (+2, +1) pixels
+    masks = np.zeros((2, 48, 64), np.float32)
+    masks[:, 6:42, 8:58] = 1
     found = video_flow(frames, masks)
-    assert found.flow.shape == (1, 64, 64, 2) and found.valid.shape == (1, 64, 64)
+    assert found.flow.shape == (1, 48, 64, 2) and found.valid.shape == (1, 48, 64)
     trusted = found.valid[0] > 0.5
-    assert trusted.sum() > 0.7 * 40 * 40 and not trusted[:8].any() and not trusted[:, 56:].any()
+    assert not trusted[:6].any() and not trusted[:, 58:].any()  # background
+    assert not trusted[6:9].any() and not trusted[:, 8:11].any()  # the 3-pixel border band of the mask
+    assert trusted[10:20, 12:30].mean() > 0.9
+    # a hole in the second frame's mask: the pixels that move into it are not trusted
+    holed = masks.copy()
+    holed[1, 20:30, 20:40] = 0
+    assert not (video_flow(frames, holed).valid[0, 20:28, 19:37] > 0.5).any() and trusted[20:28, 19:37].all()
+    # forward and backward flow never agree to a millionth of a pixel: nothing is trusted
+    assert not video_flow(frames, masks, consistency_px=1e-6).valid.any()
     assert np.allclose(np.median(found.flow[0][trusted], axis=0), [2.0, 1.0], atol=0.1)
-    with pytest.raises(InputError):
-        video_flow(frames[..., :2], masks)
+    for bad in (frames[..., :2], frames[:, :12, :12]):
+        with pytest.raises(InputError):
+            video_flow(bad, masks[:, : bad.shape[1], : bad.shape[2]])
 
-    # brought to half the size: half the pixels of motion, the mean over the trusted pixels, and their share
-    half = resized_flow(found, 32, 32)
-    assert half.flow.shape == (1, 32, 32, 2)
-    assert np.allclose(np.median(half.flow[0][half.valid[0] > 0.99], axis=0), [1.0, 0.5], atol=0.05)
-    block = found.valid[0, 8:10, 8:10]  # the pixels of the half-size pixel (4, 4), the mask's corner
-    assert half.valid[0, 4, 4] == pytest.approx(block.mean())
-    assert not half.valid[0, :4].any()
+    # brought to 32 x 12 (u halved, v quartered): the mean over the trusted pixels, and their share
+    small = resized_flow(found, 32, 12)
+    assert small.flow.shape == (1, 12, 32, 2)
+    assert np.allclose(np.median(small.flow[0][small.valid[0] > 0.99], axis=0), [1.0, 0.25], atol=0.05)
+    block = found.valid[0, 8:12, 10:12]  # the pixels of the small pixel (5, 2): the border band's edge
+    assert 0 < block.mean() < 1 and small.valid[0, 2, 5] == pytest.approx(block.mean())
+    assert not small.valid[0, :1].any()
