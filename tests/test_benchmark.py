@@ -110,15 +110,19 @@ def test_refine_variants_are_valid_configs():
         assert all(getattr(cfg, k) == v for k, v in overrides.items()), name
     # crease 20 is the default since 2026-12-15; the variants measured before it keep the plain graph
     assert RefineConfig().crease == 20.0 and variants["refined"] == {}
-    creased = {"refined", "refined_crease20", "refined_pixel1_first_crease20", "refined_crease10_both",
-               "refined_color_boundary"}
+    # variants measured from the current default (the flow term, 2026-12-21) add only their own settings
+    current = {"refined", "refined_flow003", "refined_flow01", "refined_flow03", "refined_flow1"}
+    for name in current:
+        assert set(variants[name]) <= {"w_flow"}, name
+    creased = current | {"refined_crease20", "refined_pixel1_first_crease20", "refined_crease10_both",
+                         "refined_color_boundary"}
     for name, overrides in variants.items():
         if name not in creased:
             assert overrides.get("crease") == 0.0, name
     # the colour render's edge derivative is off by default since 2026-12-20; every variant was measured with it
     assert RefineConfig().color_boundary is False
     for name, overrides in variants.items():
-        assert name == "refined" or overrides.get("color_boundary") is True, name
+        assert name in current or overrides.get("color_boundary") is True, name
 
 
 def test_refine_method_improves_the_input_view_on_a_quick_case():
