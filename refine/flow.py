@@ -2,13 +2,15 @@
 
 The silhouette says where the object's outline is, not how the inside moves: two legs that overlap in the view,
 or an arm rising past the end of the silhouette's basin, give it no gradient towards the truth. The video's own
-frame-to-frame motion does. On the benchmark's sticking cases, the flow between consecutive input frames (DIS, at
+frame-to-frame motion might. On the benchmark's sticking cases, the flow between consecutive input frames (DIS, at
 the refinement's size) is about half as far from the true image motion of the stuck parts as the refined frames'
-own motion is (docs/refinement.md, "An optical-flow term").
+own motion is. But it is too slow: on these smoothly coloured parts it measures 0.33-0.87 of the true motion, and
+the term made the benchmark worse at every weight tried, so it is off by default (docs/refinement.md, "An
+optical-flow term").
 
 The flow is OpenCV's DIS (dense inverse search: Kroeger et al., ECCV 2016) on the frames' grey levels, forward
-and backward; a pixel counts where the two agree (forward-backward consistency) and where the object covers it in
-both frames.
+and backward; a pixel counts where the two agree (forward-backward consistency) and where the object, its mask
+shrunk by a few pixels, covers it in both frames.
 """
 
 from __future__ import annotations
