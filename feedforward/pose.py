@@ -448,8 +448,10 @@ def warped_templates(image0: torch.Tensor, camera: Camera, points: np.ndarray, t
 def _pixels(cam: np.ndarray, camera: Camera) -> np.ndarray:
     """Pixels (column, row) of points in ``camera``'s coordinates (right, up, forward) [..., 3] -> [..., 2]."""
     f = camera.focal_px
-    return np.stack([0.5 * camera.width + f * cam[..., 0] / cam[..., 2],
-                     0.5 * camera.height - f * cam[..., 1] / cam[..., 2]], -1)
+    out = np.empty((*cam.shape[:-1], 2), cam.dtype)  # written in place: this runs every Gauss-Newton step
+    np.add(0.5 * camera.width, f * cam[..., 0] / cam[..., 2], out=out[..., 0])
+    np.subtract(0.5 * camera.height, f * cam[..., 1] / cam[..., 2], out=out[..., 1])
+    return out
 
 
 def _projector(camera: Camera):
@@ -468,7 +470,7 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
     cost before, cost after)."""
     basis, crosses = _axes(camera)  # world -> camera axes (right, up, forward); for the Jacobian's cross products
     across = basis[:2].T  # [3, 2]: the translation's two directions
-    f, half_w, half_h = camera.focal_px, 0.5 * camera.width, 0.5 * camera.height
+    f = camera.focal_px
     offset = (centre - np.asarray(camera.position)) @ basis.T  # the centre in camera coordinates
     rel0 = points - centre
     n = len(points)
@@ -476,10 +478,7 @@ def fit_correction(points: np.ndarray, targets: np.ndarray, centre: np.ndarray, 
     def project(rot, shift):
         a = rel0 @ rot.T
         cam = a @ basis.T + (offset + basis @ shift)
-        uv = np.empty((n, 2))  # _pixels, written into one array
-        np.add(half_w, f * cam[:, 0] / cam[:, 2], out=uv[:, 0])
-        np.subtract(half_h, f * cam[:, 1] / cam[:, 2], out=uv[:, 1])
-        return a, cam, uv
+        return a, cam, _pixels(cam, camera)
 
     rot, shift = np.eye(3), np.zeros(3)
     _, _, uv = project(rot, shift)

@@ -724,10 +724,15 @@ class Refiner:
         """:func:`regularizers.losses.flow_loss` over the pairs (i, i + 1) of consecutive frames among ``frames``
         [F, W, 3] (frame numbers ``ids``), averaged over the views that carry a flow."""
         values = []
+        with torch.no_grad():  # the frames' points and normals, for the views' visibility tests
+            surfaces = {}
+            for i in sorted({int(j) for j in pairs} | {int(j) + 1 for j in pairs}):
+                points = frames[i].double().numpy()
+                surfaces[i] = (points, vertex_normals(points, self.weld.faces))
         for camera, _, _, _, flow in targets:
             if flow is None:
                 continue
-            visible = _visible_pairs(frames, self.weld.faces, camera, pairs)
+            visible = _visible_pairs(surfaces, camera, pairs)
             uv_a, _ = camera.project(frames[pairs])
             uv_b, _ = camera.project(frames[pairs + 1])
             at = torch.as_tensor(ids)[pairs]
@@ -805,16 +810,13 @@ class Refiner:
         return terms
 
 
-def _visible_pairs(frames: torch.Tensor, faces: np.ndarray, camera: Camera, pairs: torch.Tensor) -> torch.Tensor:
-    """Which vertices ``camera`` sees in both frames of each pair (i, i + 1) of ``frames`` [F, V, 3] (indices
-    ``pairs`` [P] into them) -> bool [P, V]; no gradients."""
+def _visible_pairs(surfaces: dict[int, tuple[np.ndarray, np.ndarray]], camera: Camera, pairs: torch.Tensor) -> torch.Tensor:
+    """Which vertices ``camera`` sees in both frames of each pair (i, i + 1) (indices ``pairs`` [P] into the
+    evaluated frames), from each frame's points and vertex normals ``surfaces[i]`` ([V, 3] each) -> bool [P, V]."""
     seen = {}
-    with torch.no_grad():
-        for i in sorted({int(j) for j in pairs} | {int(j) + 1 for j in pairs}):
-            points = frames[i].double().numpy()
-            uv, depth = (x.numpy() for x in camera.project(frames[i].double()))
-            seen[i] = visible_vertices(points, vertex_normals(points, faces), uv, depth, camera.position, camera.width,
-                                       camera.height)
+    for i, (points, normals) in surfaces.items():
+        uv, depth = (x.numpy() for x in camera.project(torch.from_numpy(points)))
+        seen[i] = visible_vertices(points, normals, uv, depth, camera.position, camera.width, camera.height)
     return torch.as_tensor(np.stack([seen[int(j)] & seen[int(j) + 1] for j in pairs]))
 
 
