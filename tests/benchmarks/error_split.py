@@ -2,13 +2,18 @@
 the squared error (Rec MSE) before and after removing each frame's best rigid motion (Procrustes), the
 centroid's error along the input camera's axis (depth) and across it, its motion towards the camera, the
 per-vertex error along the view rays and across them (root mean square), and the same split for the
-stuck parts of the sticking cases (per part).
+stuck parts of the sticking cases (per part). ``--chamfer N``: also each method's CD (the benchmark's, on N
+samples) as it is, with each frame moved along the line of sight to its centroid until the centroid's depth is the
+truth's (``depth oracle``: what a perfect per-frame depth would give), with the centroid moved onto the truth's
+(``centroid oracle``), and with each frame's best rigid motion removed (``rigid oracle``).
 
     python tests/benchmarks/error_split.py --cases torus-wave,arms_against [--save DIR] [--overrides '{"crease": 0}']
+        [--chamfer 20000]
 
 Runs the shipped network and the default refinement on each case (about 2-3 minutes per case on 2
 cores); ``--save`` keeps the frames as DIR/CASE.npz. Figures in docs/refinement.md ("Torus wave and
-raised arms"), measured with the plain graph of that date: ``--overrides '{"crease": 0}'``)."""
+raised arms", measured with the plain graph of that date: ``--overrides '{"crease": 0}'``; and, with ``--chamfer``,
+"Where the refined error is: each frame's depth")."""
 
 import argparse
 import json
@@ -17,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from feedforward import metrics
 from feedforward.data.procedural import generate
 from refine.benchmark import DEFAULT_ASSETS_DIR, cases, evaluation_configs, raw_method, refine_method, static_method
 from regularizers.arap import rotation_from_covariance
@@ -57,6 +63,26 @@ def split(pred: np.ndarray, gt: np.ndarray, position: np.ndarray, axis: np.ndarr
     return row
 
 
+def depth_oracle(pred: np.ndarray, gt: np.ndarray, position: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """``pred`` [T, V, 3] with each frame moved along the line of sight from ``position`` to its centroid until the
+    centroid's depth (along the camera's unit ``axis``) is ``gt``'s: the centroid keeps its image position."""
+    centre = pred.mean(1)
+    ray = centre - position
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    shift = ((gt.mean(1) - centre) @ axis) / (ray @ axis)  # along the ray, as far as the depth error
+    return pred + (shift[:, None] * ray)[:, None]
+
+
+def chamfer_split(pred: np.ndarray, gt: np.ndarray, faces: np.ndarray, position: np.ndarray, axis: np.ndarray,
+                  samples: int) -> dict:
+    """The benchmark's CD (mean over frames) of ``pred`` against ``gt`` [T, V, 3], as it is and with three oracles:
+    the truth's centroid depth, its centroid, and each frame's best rigid motion."""
+    cd = lambda p: float(metrics.sequence_chamfer(p, faces, gt, faces, samples=samples)["cd"].mean())
+    return {"cd": cd(pred), "depth_oracle": cd(depth_oracle(pred, gt, position, axis)),
+            "centroid_oracle": cd(pred + (gt.mean(1) - pred.mean(1))[:, None]),
+            "rigid_oracle": cd(np.stack([procrustes(p, g) for p, g in zip(pred, gt)]))}
+
+
 def _towards(values: np.ndarray) -> str:
     """A centroid's motion towards the camera [T]: its range over all frames, and every 4th frame."""
     return (f"min {values.min():+.4f} max {values.max():+.4f}; every 4th frame "
@@ -68,6 +94,8 @@ def main() -> int:
     parser.add_argument("--cases", required=True, help="comma-separated substrings of benchmark case names")
     parser.add_argument("--save", type=Path, help="folder for the frames (CASE.npz)")
     parser.add_argument("--overrides", default="{}", help="RefineConfig fields of the refinement, as JSON")
+    parser.add_argument("--chamfer", type=int, default=0, metavar="N",
+                        help="also each method's CD on N samples, as it is and with the depth, centroid and rigid oracles")
     args = parser.parse_args()
     overrides = json.loads(args.overrides)
     configs = {f"{c.family}-{c.motion}-{c.seed}": c for c, _ in evaluation_configs()}
@@ -90,6 +118,10 @@ def main() -> int:
             print(f"   {method:8s} Rec MSE {row['rec_mse']:.5f} (per-frame rigid motion removed {row['rec_mse_rigid_removed']:.5f})"
                   f"  centroid error: depth {row['centroid_depth_rms']:.4f} across {row['centroid_across_rms']:.4f}"
                   f"  vertices: along rays {row['ray_rms']:.4f} across {row['across_rms']:.4f}")
+            if args.chamfer:
+                c = chamfer_split(pred, gt, case.gt.faces, position, axis, args.chamfer)
+                print(f"   {'':8s} CD {c['cd']:.4f}, depth oracle {c['depth_oracle']:.4f}, centroid oracle "
+                      f"{c['centroid_oracle']:.4f}, rigid oracle {c['rigid_oracle']:.4f}")
             if method != "static":
                 print(f"   {'':8s} centroid towards the camera: {_towards(row['centroid_towards_camera'])}")
             if asset is not None:
