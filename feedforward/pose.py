@@ -87,6 +87,10 @@ class PoseCorrection:
     default: the scale of the matches is the mesh's size as much as its depth, and where the network gets the size
     wrong (it shrinks the real assets by 2-7%), the fit moves the mesh in depth to make up for it (docs/network.md,
     "Depth from the scale of the matches")."""
+    depth_every_frame: bool = False
+    """With ``depth``, also fit the depth of the frames whose rigid correction was not kept (from the frame as the
+    network gave it): off, the pose correction's own default; on, the refinement's depth start
+    (:mod:`refine.depth`), which runs on frames already corrected, where few corrections are kept."""
     depth_median: int = 5
     """Frames (odd) of the running median over the frames with a depth fit."""
     depth_sigma: float = 4.0
@@ -120,7 +124,7 @@ class PoseCorrection:
                 raise InputError(f"pose correction {name} must be odd, got {getattr(self, name)}")
         if self.loss not in LOSSES:
             raise InputError(f"pose correction loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
-        for name in ("warp", "carry", "depth"):
+        for name in ("warp", "carry", "depth", "depth_every_frame"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"pose correction {name} must be true or false, got {getattr(self, name)!r}")
         for name, lo, hi in (("min_ncc", -1.0, 1.0), ("min_texture", 0.0, math.inf), ("min_gain", 0.0, 1.0),
@@ -741,7 +745,7 @@ def correct_poses(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, p
             frame_centre = frame.mean(0)
             rotation = _best_rotation(net, frame, net_centre, frame_centre)
             previous = corrections[t] = (rotation, frame_centre - net_centre)
-        if c.depth and candidates:  # the scale of the matches of the corrected frame: its depth
+        if c.depth and (candidates or c.depth_every_frame):  # the scale of the matches of the frame: its depth
             frame = out[t].astype(np.float64)
             q, _, target, ok = matches(frame, search)
             if ok.sum() >= c.min_matches:

@@ -208,6 +208,13 @@ class RefineConfig:
     from the static mesh there did not help (docs/refinement.md, "The start"), so ``raw`` is the default."""
     start_margin: float = 0.0
     """IoU by which the static start must beat the raw frames to be chosen (``start="auto"``)."""
+    start_depth: bool = False
+    """Move each frame of a raw start along the line of sight where the silhouette and the scale of the matches
+    agree on its depth, by the smaller of their two shifts (:mod:`refine.depth`; one input view only: several see
+    depth themselves; 17 renders a frame, 4-18 s on a 32-frame clip). Off by default: on the benchmark it takes the
+    mean CD from 0.0803 to 0.0758 (the quadruped from 0.0990 to 0.0711), but on a held-out clip that is not a
+    benchmark case (torus bend, seed 113) it takes the refined CD from 0.0659 to 0.0820, worse than raw's 0.0741
+    (docs/refinement.md, "The start's depth")."""
     escalate_iou: float = 0.85
     """Escalation: when the refined frames' input-view silhouette IoU (at 256 px, mean over the refined
     frames and views) stays below this, refine again from the same start with more reach (node
@@ -329,6 +336,8 @@ class RefineConfig:
             raise InputError(f"start must be 'raw', 'static' or 'auto', got {self.start!r}")
         if not 0 <= self.start_margin <= 1:
             raise InputError(f"start_margin must lie in [0, 1], got {self.start_margin}")
+        if not isinstance(self.start_depth, bool):
+            raise InputError(f"start_depth must be true or false, got {self.start_depth!r}")
         if self.depth_reference not in ("raw", "start"):
             raise InputError(f"depth_reference must be 'raw' or 'start', got {self.depth_reference!r}")
         if self.optimizer not in ("adam", "vector_adam"):
@@ -589,7 +598,20 @@ class Refiner:
             start = raw.copy()
             start[frames] = raw[0]  # frames outside ``frames`` (frame 0 unless refined) stay as given
             return start, {"start": "static", **info}
+        if cfg.start_depth and cfg.mode == "reconstruct" and len(views) == 1:
+            offsets, report = self._depth_offsets(raw, views[0], frames)
+            return raw + offsets[:, None], {"start": "raw", "depth": report}
         return raw, {"start": "raw"}
+
+    def _depth_offsets(self, raw: np.ndarray, view: View, frames: np.ndarray) -> tuple[np.ndarray, dict]:
+        """:func:`refine.depth.depth_start` on the node-wise rigid fits to the welded ``raw`` [T, W, 3] (what the
+        optimisation starts from) seen by ``view``: the offsets [T, 3] of ``frames`` and the report."""
+        from .depth import depth_start
+
+        fits = self.weld.expand(self._frames(self.deformation_graph(raw), raw, frames))
+        small = scaled_camera(view.camera, self.config.size)
+        return depth_start(self.renderer, view.frames, view.masks, _resize(view.masks, small.width, small.height),
+                           self.rest, self.faces, fits, view.camera, small, frames, self.config.seed)
 
     def _input_iou(self, vertices: np.ndarray, views: list[View], frames: np.ndarray, seed: int | None = None) -> float:
         """:meth:`input_iou` of welded frames [T, W, 3]."""

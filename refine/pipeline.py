@@ -218,6 +218,11 @@ def _report_md(report: dict) -> str:
     if "static_iou" in begin:
         lines += ["", f"Start: the {begin['start']} frames (input-view IoU of the network's frames "
                   f"{begin['raw_iou']:.3f}, of the reference mesh left static {begin['static_iou']:.3f}; --start)."]
+    if "depth" in begin:
+        d = begin["depth"]
+        lines += ["", f"Start's depth: {d['frames_moved']} of {d['frames']} frames moved along the line of sight, where "
+                  f"the silhouette and the matches agree (mean shift {d['mean_abs']:.4f} in the normalised space, "
+                  f"{d['seconds']:.1f} s; --start-depth)."]
     stages = report["refinement"].get("stages") or []
     if len(stages) > 1:
         first, second = stages[0], stages[1]

@@ -369,6 +369,22 @@ def test_depth_fit_follows_an_approach_that_the_rigid_correction_misses():
     np.testing.assert_allclose(less, np.median(depth_of(each)[:3] - depth_of(rigid)[:3]), atol=2e-4)
 
 
+def test_depth_of_frames_without_a_kept_correction_is_fitted_only_on_request():
+    """An ellipsoid that only comes nearer: no rigid correction explains that, so none is kept, and by default no
+    frame gets a depth fit; with ``depth_every_frame`` every frame does, and the depth error falls by more than
+    half (the refinement's depth start runs the correction on frames already corrected)."""
+    v, f, _, gt, frames, cam = _turning_sphere([0] * 6, approach=0.015)
+    static = np.repeat(v[None], len(gt), 0).astype(np.float32)
+    error = lambda out: np.abs(out.mean(1)[:, 2] - gt.mean(1)[:, 2]).mean()
+    settings = PoseCorrection(depth=True, depth_anchor=0)
+    plain, report = correct_poses(frames, v, f, static, cam, settings)
+    assert report["frames_corrected"] == 0 and report["frames_depth"] == 0
+    np.testing.assert_array_equal(plain, static)
+    every, report = correct_poses(frames, v, f, static, cam, replace(settings, depth_every_frame=True))
+    assert report["frames_corrected"] == 0 and report["frames_depth"] == 5
+    assert error(every) < 0.5 * error(static)
+
+
 def test_carrying_the_previous_correction_follows_a_turn_too_far_for_one_search():
     """A network that predicts no motion at all, on an ellipsoid turning by 12 degrees a frame: from the
     network's frame alone the later frames are out of reach of the search; started from the previous frame's
@@ -482,6 +498,7 @@ def test_benchmark_refuses_a_depth_fit_without_the_correction(tmp_path):
                                                    ("support_px", 0.0, "support_px"),
                                                    ("silhouette_slack", 1.5, "silhouette_slack"),
                                                    ("depth", "on", "depth must be true or false"),
+                                                   ("depth_every_frame", 1, "depth_every_frame must be true or false"),
                                                    ("depth_median", 4, "depth_median must be odd"),
                                                    ("depth_median", 0, "depth_median"),
                                                    ("depth_sigma", -1.0, "depth_sigma"),
