@@ -234,6 +234,7 @@ METHODS: dict[str, Callable[[BenchmarkCase], np.ndarray]] = {
     "refined_flow03": refine_method({"w_flow": 0.3}),
     "refined_flow1": refine_method({"w_flow": 1.0}),
     "refined_start_depth": refine_method({"start_depth": True}),
+    "refined_start_swing": refine_method({"start_swing": True}),
     "refined_wide_reg": _variant({"regularized_frames": 16}),
     "refined_silhouette_only": _variant({"w_perceptual": 0.0}),
     "refined_ssim": _variant({"w_perceptual": 0.0, "w_ssim": 0.05}),

@@ -215,6 +215,13 @@ class RefineConfig:
     mean CD from 0.0803 to 0.0758 (the quadruped from 0.0990 to 0.0711), but on a held-out clip that is not a
     benchmark case (torus bend, seed 113) it takes the refined CD from 0.0659 to 0.0820, worse than raw's 0.0741
     (docs/refinement.md, "The start's depth")."""
+    start_swing: bool = False
+    """Swing the parts of each frame of the start in the input view's image plane where that fits the views
+    better: the parts are subtrees of a tree over the graph's nodes, each turned about its joint by the best of six
+    angles, kept where the silhouettes and colours fit better (:mod:`refine.swing`; after ``start_depth``; up to 4 s
+    a frame on 6k vertices). Off by default: on the benchmark it takes the refined trajectory error of the stuck
+    legs from 0.0957 to 0.0834 (raw 0.0960) and of the arms from 0.1798 to 0.1399, but the mean CD of twelve cases
+    from 0.0821 to 0.0855 (docs/refinement.md, "Swung parts in the start")."""
     escalate_iou: float = 0.85
     """Escalation: when the refined frames' input-view silhouette IoU (at 256 px, mean over the refined
     frames and views) stays below this, refine again from the same start with more reach (node
@@ -338,6 +345,8 @@ class RefineConfig:
             raise InputError(f"start_margin must lie in [0, 1], got {self.start_margin}")
         if not isinstance(self.start_depth, bool):
             raise InputError(f"start_depth must be true or false, got {self.start_depth!r}")
+        if not isinstance(self.start_swing, bool):
+            raise InputError(f"start_swing must be true or false, got {self.start_swing!r}")
         if self.depth_reference not in ("raw", "start"):
             raise InputError(f"depth_reference must be 'raw' or 'start', got {self.depth_reference!r}")
         if self.optimizer not in ("adam", "vector_adam"):
@@ -598,10 +607,25 @@ class Refiner:
             start = raw.copy()
             start[frames] = raw[0]  # frames outside ``frames`` (frame 0 unless refined) stay as given
             return start, {"start": "static", **info}
+        info = {"start": "raw"}
         if cfg.start_depth and cfg.mode == "reconstruct" and len(views) == 1:
-            offsets, report = self._depth_offsets(raw, views[0], frames)
-            return raw + offsets[:, None], {"start": "raw", "depth": report}
-        return raw, {"start": "raw"}
+            offsets, info["depth"] = self._depth_offsets(raw, views[0], frames)
+            raw = raw + offsets[:, None]
+        if cfg.start_swing and cfg.mode == "reconstruct" and views:
+            raw, info["swing"] = self._swung(raw, views, frames)
+        return raw, info
+
+    def _swung(self, raw: np.ndarray, views: list[View], frames: np.ndarray) -> tuple[np.ndarray, dict]:
+        """:func:`refine.swing.swing_start` on the welded ``raw`` [T, W, 3], its parts from the first run's graph,
+        against ``views`` at the refinement's size: the swung frames [T, W, 3] and the report."""
+        from .swing import kinematic_parts, swing_start
+
+        cfg = self.config
+        parts = kinematic_parts(self._rest, self.weld.faces, self.graph_weights(cfg.crease), cfg.crease)
+        cameras = [scaled_camera(view.camera, cfg.size) for view in views]
+        videos = [_resize(view.frames, c.width, c.height) for view, c in zip(views, cameras)]
+        masks = [_resize(view.masks, c.width, c.height) for view, c in zip(views, cameras)]
+        return swing_start(self.renderer, raw, parts, cameras, videos, masks, frames, cfg.seed, self.weld.expand)
 
     def _depth_offsets(self, raw: np.ndarray, view: View, frames: np.ndarray) -> tuple[np.ndarray, dict]:
         """:func:`refine.depth.depth_start` on the node-wise rigid fits to the welded ``raw`` [T, W, 3] (what the

@@ -223,6 +223,10 @@ def _report_md(report: dict) -> str:
         lines += ["", f"Start's depth: {d['frames_moved']} of {d['frames']} frames moved along the line of sight, where "
                   f"the silhouette and the matches agree (mean shift {d['mean_abs']:.4f} in the normalised space, "
                   f"{d['seconds']:.1f} s; --start-depth)."]
+    if "swing" in begin:
+        d = begin["swing"]
+        lines += ["", f"Start's parts: {d['swings']} swings of {d['parts']} parts kept in {d['frames_moved']} of "
+                  f"{d['frames']} frames, where the input views fit better ({d['seconds']:.1f} s; --start-swing)."]
     stages = report["refinement"].get("stages") or []
     if len(stages) > 1:
         first, second = stages[0], stages[1]

@@ -110,11 +110,12 @@ def test_refine_variants_are_valid_configs():
         assert all(getattr(cfg, k) == v for k, v in overrides.items()), name
     # crease 20 is the default since 2026-12-15; the variants measured before it keep the plain graph
     assert RefineConfig().crease == 20.0 and variants["refined"] == {}
-    # variants measured from the current default (the flow term and the start's depth, 2026-12-21) add only their
-    # own settings
-    current = {"refined", "refined_flow003", "refined_flow01", "refined_flow03", "refined_flow1", "refined_start_depth"}
+    # variants measured from the current default (the flow term, the start's depth and its parts, 2026-12-21) add only
+    # their own settings
+    current = {"refined", "refined_flow003", "refined_flow01", "refined_flow03", "refined_flow1", "refined_start_depth",
+               "refined_start_swing"}
     for name in current:
-        assert set(variants[name]) <= {"w_flow", "start_depth"}, name
+        assert set(variants[name]) <= {"w_flow", "start_depth", "start_swing"}, name
     creased = current | {"refined_crease20", "refined_pixel1_first_crease20", "refined_crease10_both",
                          "refined_color_boundary"}
     for name, overrides in variants.items():

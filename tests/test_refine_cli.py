@@ -142,6 +142,16 @@ def test_start_depth_is_reported(tiny, tmp_path):
     assert f"Start's depth: {depth['frames_moved']} of 3 frames" in (out / "report.md").read_text()
 
 
+def test_start_swing_is_reported(tiny, tmp_path):
+    out = tmp_path / "out"
+    assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
+                 "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--no-compare-video",
+                 "--start-swing"]) == 0
+    swing = json.loads((out / "report.json").read_text())["refinement"]["start"]["swing"]
+    assert swing["frames"] == 3 and 0 <= swing["frames_moved"] <= 3 and swing["parts"] >= 0 and swing["seconds"] >= 0
+    assert f"Start's parts: {swing['swings']} swings of {swing['parts']} parts" in (out / "report.md").read_text()
+
+
 def test_fast_mode_and_reproducibility(tiny, tmp_path):
     args = [str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--decode-size", str(SIZE),
             "--quiet", "--no-compare-video"]
