@@ -132,24 +132,27 @@ def test_escalation_is_reported(tiny, tmp_path):
     assert f"Start: the {start['start']} frames" in (out / "report.md").read_text()
 
 
-def test_start_depth_is_reported(tiny, tmp_path):
+def _start_reported(tiny, tmp_path, flag: str) -> tuple[dict, str]:
+    """A short refinement with a start option ``flag``: report.json's start and report.md's text."""
     out = tmp_path / "out"
     assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
                  "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--no-compare-video",
-                 "--start-depth"]) == 0
-    depth = json.loads((out / "report.json").read_text())["refinement"]["start"]["depth"]
+                 flag]) == 0
+    return json.loads((out / "report.json").read_text())["refinement"]["start"], (out / "report.md").read_text()
+
+
+def test_start_depth_is_reported(tiny, tmp_path):
+    start, text = _start_reported(tiny, tmp_path, "--start-depth")
+    depth = start["depth"]
     assert depth["frames"] == 3 and 0 <= depth["frames_moved"] <= 3 and depth["mean_abs"] >= 0
-    assert f"Start's depth: {depth['frames_moved']} of 3 frames" in (out / "report.md").read_text()
+    assert f"Start's depth: {depth['frames_moved']} of 3 frames" in text
 
 
 def test_start_swing_is_reported(tiny, tmp_path):
-    out = tmp_path / "out"
-    assert _run([str(tiny / "ball.mp4"), "--mesh", str(tiny / "ball.ply"), "--out", str(out), "--iters", "2",
-                 "--size", "32", "--decode-size", str(SIZE), "--nodes", "8", "--quiet", "--no-compare-video",
-                 "--start-swing"]) == 0
-    swing = json.loads((out / "report.json").read_text())["refinement"]["start"]["swing"]
+    start, text = _start_reported(tiny, tmp_path, "--start-swing")
+    swing = start["swing"]
     assert swing["frames"] == 3 and 0 <= swing["frames_moved"] <= 3 and swing["parts"] >= 0 and swing["seconds"] >= 0
-    assert f"Start's parts: {swing['swings']} swings of {swing['parts']} parts" in (out / "report.md").read_text()
+    assert f"Start's parts: {swing['swings']} swings of {swing['parts']} parts" in text
 
 
 def test_fast_mode_and_reproducibility(tiny, tmp_path):
