@@ -58,9 +58,9 @@ def agreed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(np.sign(a) == np.sign(b), np.sign(a) * np.minimum(np.abs(a), np.abs(b)), 0.0)
 
 
-def _soft_iou(alpha: np.ndarray, mask: np.ndarray) -> float:
-    """Soft IoU of a render [H, W] against a mask [H, W]."""
-    return float(np.minimum(alpha, mask).sum() / max(float(np.maximum(alpha, mask).sum()), 1e-9))
+def soft_iou(alpha: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Soft IoU (sum of minima over sum of maxima) of renders [..., H, W] against masks [..., H, W] -> [...]."""
+    return np.minimum(alpha, mask).sum((-2, -1)) / np.maximum(np.maximum(alpha, mask).sum((-2, -1)), 1e-9)
 
 
 def _grid(centre: float, step: float, reach: float) -> np.ndarray:
@@ -89,7 +89,7 @@ def silhouette_shifts(renderer, frames: np.ndarray, directions: np.ndarray, came
             stack = np.stack([frames[t] + s * directions[t] for t, s in chunk]).astype(np.float32)
             _, alpha = renderer.render_numpy(stack, camera, spp=SPP, seed=seed)
             for (t, s), a in zip(chunk, alpha[:, 0]):
-                iou = _soft_iou(a, masks[t])
+                iou = float(soft_iou(a, masks[t]))
                 if iou > found[t][0]:
                     found[t] = (iou, s)
     for t, (_, s) in found.items():

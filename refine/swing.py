@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from render.camera import Camera
 
+from .depth import soft_iou
 from .graph import GraphWeights, edge_graph
 
 ANGLES = np.radians([-40.0, -25.0, -10.0, 10.0, 25.0, 40.0])
@@ -54,10 +55,8 @@ renders at another sample count, no swing gained more than 0.0007)."""
 
 @dataclass
 class Part:
-    """One part of :func:`kinematic_parts`."""
+    """One part of :func:`kinematic_parts`: a node's subtree."""
 
-    node: int
-    """The node (index into the graph's nodes) whose subtree it is."""
     members: np.ndarray
     """[M] vertices with a weight above 1e-3."""
     weight: np.ndarray
@@ -102,7 +101,7 @@ def kinematic_parts(rest: np.ndarray, faces: np.ndarray, graph: GraphWeights, cr
         joint = np.flatnonzero((weight > 0.25) & (weight < 0.75))
         if len(joint) < 3:  # a hard boundary: the parent node
             joint = np.array([graph.nodes[parents[i]]])
-        parts.append(Part(int(i), members, weight[members].astype(np.float64), joint))
+        parts.append(Part(members, weight[members].astype(np.float64), joint))
     return parts
 
 
@@ -128,10 +127,8 @@ def _costs(renderer, meshes: np.ndarray, frames: np.ndarray, cameras: list[Camer
         for c in range(len(cameras)):
             mask, video, a = masks[c][at], videos[c][at], alpha[:, c]
             union = np.maximum(a, mask)
-            area = np.maximum(union.sum((1, 2)), 1e-9)
-            iou = np.minimum(a, mask).sum((1, 2)) / area
-            colour = (np.abs(rgb[:, c] - video).sum(-1) * union).sum((1, 2)) / area
-            costs[start:start + len(chunk)] += ((1.0 - iou) + COLOUR * colour) / len(cameras)
+            colour = (np.abs(rgb[:, c] - video).sum(-1) * union).sum((1, 2)) / np.maximum(union.sum((1, 2)), 1e-9)
+            costs[start:start + len(chunk)] += ((1.0 - soft_iou(a, mask)) + COLOUR * colour) / len(cameras)
     return costs
 
 
@@ -145,9 +142,10 @@ def swing_start(renderer, frames: np.ndarray, parts: list[Part], cameras: list[C
     ids = np.asarray(ids, np.int64)
     out = np.array(frames, np.float64, copy=True)
     turned = np.zeros(len(ids), np.int64)
-    best = _costs(renderer, out[ids], ids, cameras, videos, masks, seed, expand) if len(ids) and parts else None
+    searched = parts if len(ids) else []  # nothing to search: no render at all
+    best = _costs(renderer, out[ids], ids, cameras, videos, masks, seed, expand) if searched else None
     position = np.asarray(cameras[0].position, np.float64)
-    for part in parts if best is not None else []:
+    for part in searched:
         candidates = []
         for t in ids:
             sight = out[t][part.joint].mean(0) - position  # turned in the first view's image plane

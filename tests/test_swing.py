@@ -61,14 +61,14 @@ def test_the_stick_is_a_part_and_the_ball_is_not_in_it():
 
 def test_a_swing_turns_each_vertex_by_its_weight():
     v, f, _, is_stick = _body_and_stick()
-    part = S.Part(0, np.flatnonzero(is_stick), np.ones(is_stick.sum()), np.flatnonzero(is_stick)[:1])
+    part = S.Part(np.flatnonzero(is_stick), np.ones(is_stick.sum()), np.flatnonzero(is_stick)[:1])
     np.testing.assert_allclose(S.swung(v, part, 0.0, np.array([0.0, 0.0, 1.0])), v)
     turned = S.swung(v, part, np.radians(30), np.array([0.0, 0.0, 1.0]))
     np.testing.assert_array_equal(turned[~is_stick], v[~is_stick])
     joint = v[part.joint].mean(0)
     d = lambda x: np.linalg.norm(x[is_stick] - joint, axis=1)
     np.testing.assert_allclose(d(turned), d(v))  # rigid about the joint
-    half = S.Part(0, part.members, np.full(len(part.members), 0.5), part.joint)
+    half = S.Part(part.members, np.full(len(part.members), 0.5), part.joint)
     np.testing.assert_allclose(S.swung(v, half, np.radians(30), np.array([0.0, 0.0, 1.0])),
                                S.swung(v, part, np.radians(15), np.array([0.0, 0.0, 1.0])))
 
