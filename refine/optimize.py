@@ -268,17 +268,22 @@ class RefineConfig:
     """``reconstruct`` (the mesh is the object in the video) or ``retarget`` (no image terms)."""
     seed: int = 0
     deterministic: bool = True
-    """Bitwise the same result for the same input and seed (LLVM backend): the renderer on one Dr.Jit thread
-    (several sum the vertex gradients in a varying order) and torch's deterministic algorithms. Off: faster on two cores
-    (the speed benchmark: 101 s against 124 s), and results vary in the last bits from run to run, which an
-    escalation decision can amplify (docs/refinement.md, "Reproducible runs")."""
+    """Bitwise the same result for the same input and seed (LLVM backend): the renderer's gradient replays each on
+    one Dr.Jit thread (several sum the vertex gradients in a varying order), shared with ``replay_helpers``, and
+    torch's deterministic algorithms. Off: the replays on every thread of this process, no faster since the helpers
+    (the speed benchmark: 92.3 s against 92.1 s; before them 101 s against 124 s), and results vary in the last bits
+    from run to run, which an escalation decision can amplify (docs/refinement.md, "Reproducible runs")."""
+    replay_helpers: int = -1
+    """With ``deterministic``, helper processes that replay a share of each step's frames beside this one, each on
+    one thread: the same bits, a quarter less time on two cores (the speed benchmark: 81-85 s against 106-114 s),
+    about 0.5 GB each (render.replay; -1: one per core but one, at most 3; 0: none)."""
     variant: str | None = None
     """Mitsuba variant override."""
 
     def __post_init__(self):
         for name in ("iters", "frames_per_iter", "spp", "nodes", "node_neighbors", "keyframe_every", "regularized_frames",
                      "escalate_keyframe_every", "escalate_attempts", "check_every", "divergence_patience",
-                     "early_stop_patience", "seed"):
+                     "early_stop_patience", "seed", "replay_helpers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise InputError(f"{name} must be an integer, got {value!r}")
@@ -296,6 +301,8 @@ class RefineConfig:
         if not 1 <= self.check_every <= 100_000 or self.divergence_patience < 1 or self.early_stop_patience < 0:
             raise InputError(f"check_every must lie in [1, 100000], divergence_patience be >= 1 and early_stop_patience "
                              f">= 0, got {self.check_every}, {self.divergence_patience} and {self.early_stop_patience}")
+        if not -1 <= self.replay_helpers <= 256:
+            raise InputError(f"replay_helpers must lie in [-1, 256] (-1: one per core but one), got {self.replay_helpers}")
         if not 0 <= self.seed <= 2**31 - 11:  # the escalation's attempts take seed + 0..9
             raise InputError(f"seed must lie in [0, 2^31 - 11], got {self.seed}")
         if self.anchor not in ("rest", "raw"):
@@ -471,7 +478,10 @@ class Refiner:
                                                                             variant=self.config.variant,
                                                                             color_boundary=self.config.color_boundary,
                                                                             threads=1 if self.config.deterministic
-                                                                            else None))
+                                                                            else None,
+                                                                            replay_helpers=None
+                                                                            if self.config.replay_helpers < 0
+                                                                            else self.config.replay_helpers))
         return self._renderer
 
     def _targets(self, views: list[View], num_frames: int):
@@ -525,6 +535,11 @@ class Refiner:
             raise InputError(f"raw frames must have shape [T, {len(self.rest)}, 3], got {raw.shape}")
         if not np.isfinite(raw).all():
             raise InputError("raw frames contain NaN or infinite values")
+        if views and self.config.iters > 0 and self.config.mode == "reconstruct":
+            from render import replay
+
+            # the replay helpers start while the graph and the start are made
+            replay.start(self.renderer.config, frames=self.config.frames_per_iter)
         with deterministic_torch(self.config.deterministic):
             result = self._refine(self.weld.reduce(raw), views, callback)
         result.vertices = self.weld.expand(result.vertices)

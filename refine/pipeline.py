@@ -98,19 +98,35 @@ class CommandConfig:
 
 
 def estimate_memory_gb(frames: int, vertices: int, size: int, refine_size: int, iters: int,
-                       extra_frames: int = 0) -> float:
+                       extra_frames: int = 0, helpers: int = 0) -> float:
     """Peak resident memory of a job, from measured figures: about 0.6 GB of libraries and renderer, the
     network (about 2.8 GB per 256-frame window at the shipped width, measured 3.2 GB at 300 frames),
     per-frame vertex arrays (raw, refined, mesh-coordinate copies, and with refinement the residuals,
     their gradients and Adam's two moments: about 14 copies of [T, V, 3] float32), the decoded frames, and
     about 9 kB per vertex for the graph fit, ARAP and the scene (measured: 3.07 GB peak for 203,522
     vertices and 14 frames, where the terms before it give 1.2 GB), and about 600 bytes per vertex for each
-    regularised-only frame per step (measured: +0.40 GB for 16 frames at 40,962 vertices)."""
+    regularised-only frame per step (measured: +0.40 GB for 16 frames at 40,962 vertices); and with refinement
+    about 0.45 GB and 500 bytes per vertex for each of ``helpers`` gradient-replay helper processes
+    (:mod:`render.replay`; measured: 0.37 GB at 2,562 vertices, 0.42 GB at 163,842)."""
     window = min(frames, 256)
     per_vertex_frame = 12 * (14 if iters > 0 else 6)
     video = frames * (size * size * 4 + refine_size * refine_size * 16)
     return (0.6e9 + 2.8e9 * window / 256 * min(1.0, vertices / 4096 + 0.1) + frames * vertices * per_vertex_frame
-            + video + 9e3 * vertices + (600 * vertices * extra_frames if iters > 0 else 0)) / 1e9
+            + video + 9e3 * vertices + (600 * vertices * extra_frames + helpers * (0.45e9 + 500 * vertices)
+                                        if iters > 0 else 0)) / 1e9
+
+
+def _replay_helpers(rcfg: RefineConfig) -> int:
+    """The gradient-replay helpers a refinement of ``rcfg`` starts (:mod:`render.replay`): none without image terms;
+    at most one fewer than the frames a step renders."""
+    from render import replay
+    from render.renderer import RenderConfig
+
+    if rcfg.iters == 0 or rcfg.mode != "reconstruct":
+        return 0
+    render = RenderConfig(threads=1 if rcfg.deterministic else None,
+                          replay_helpers=None if rcfg.replay_helpers < 0 else rcfg.replay_helpers)
+    return min(replay.helper_count(render), rcfg.frames_per_iter - 1)
 
 
 def _decode(path: Path, size: tuple[int, int], fps: float, max_frames: int, track,
@@ -378,7 +394,8 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
         num_frames, num_vertices = len(inputs.views[0][1]), mesh.num_vertices
         side = max(inputs.views[0][1].shape[1:3])
         extra_frames = rcfg.extra_frames(num_frames)
-        need = estimate_memory_gb(num_frames, num_vertices, side, rcfg.size, rcfg.iters, extra_frames)
+        need = estimate_memory_gb(num_frames, num_vertices, side, rcfg.size, rcfg.iters, extra_frames,
+                                  _replay_helpers(rcfg))
         if need > config.max_memory_gb:
             raise InputError(f"this job needs about {need:.1f} GB ({num_frames} frames x {num_vertices:,} vertices), "
                              f"more than --max-memory-gb {config.max_memory_gb:g}; use fewer frames (--fps, a "

@@ -9,7 +9,8 @@ How gradients flow: :class:`MeshRenderFunction` is a ``torch.autograd.Function``
 (frame, camera) pair without AD (the ``direct`` integrator, RGBA film: colour and coverage in one pass).
 Its backward replays each pair through ``direct_projective.render_backward``, which adds the boundary
 (visibility) term that plain ``prb`` lacks, with the incoming image gradient, and reads the vertex
-gradient back. This avoids two measured pitfalls of wrapping several renders in ``dr.wrap`` (gradients
+gradient back; with one replay thread, helper processes replay a share of the frames, with the same bits
+(:mod:`render.replay`). This avoids two measured pitfalls of wrapping several renders in ``dr.wrap`` (gradients
 silently zeroed or crossed between frames when renders share one backward, or when frames mutate one
 scene; see MITSUBA_NOTES.md): here each frame's geometry is set right before its own backward replay.
 :func:`render_wrapped` shows the plain ``dr.wrap`` bridge for one frame and is tested to agree.
@@ -25,7 +26,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from . import backend
+from . import backend, replay
 from .camera import Camera
 from .errors import CameraError, InputError
 from .io.mesh import validate_mesh
@@ -65,6 +66,10 @@ class RenderConfig:
     follow; tested). A geometry update on one thread took 31 ms against 15 ms on two (5.3k vertices)."""
     seed: int = 0
     """Base seed; every render call advances it, so runs are reproducible and frames decorrelated."""
+    replay_helpers: int | None = None
+    """Helper processes that replay a share of a backward's frames beside this one, each on one thread, when the
+    replays are on one thread (``threads`` 1) on the CPU: the same bits, on more cores (:mod:`render.replay`).
+    None: one per core but one, at most 3; 0: none."""
 
     def __post_init__(self):
         for name in ("spp", "sppp"):
@@ -76,6 +81,9 @@ class RenderConfig:
         for name in ("threads", "forward_threads"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise InputError(f"render {name} must be >= 1 (or None: one per core), got {getattr(self, name)}")
+        if self.replay_helpers is not None and not 0 <= int(self.replay_helpers) <= 256:
+            raise InputError(f"render replay_helpers must lie in [0, 256] (or None: one per core but one), got "
+                             f"{self.replay_helpers}")
 
 
 @dataclass
@@ -119,6 +127,7 @@ class Renderer:
         self.dr = backend.drjit()
         self._state: _State | None = None
         self._calls = 0
+        self.key = replay.new_key()  # what a replay helper knows this renderer's scene by
         mi = self.mi
         self._forward_integrator = mi.load_dict({"type": "direct"})
         self._rgb_integrator = mi.load_dict({"type": "direct_projective", "sppc": int(self.config.sppc),
@@ -260,42 +269,55 @@ class Renderer:
 
     def _backward(self, vertices: np.ndarray, cameras: Sequence[Camera], grad_rgb: np.ndarray | None,
                   grad_alpha: np.ndarray | None) -> np.ndarray:
+        self._ensure(cameras)
+        seed = self.next_seed()
+        jobs = []  # the frames with a gradient, last to first (the forward left the last one in the scene)
+        for t in reversed(range(len(vertices))):
+            g_rgb = grad_rgb[t] if grad_rgb is not None and np.any(grad_rgb[t]) else None
+            g_alpha = grad_alpha[t] if grad_alpha is not None and np.any(grad_alpha[t]) else None
+            if g_rgb is not None or g_alpha is not None:
+                jobs.append((t, vertices[t], g_rgb, g_alpha))
+        grad = np.zeros_like(vertices, dtype=np.float32)
+        for t, g in replay.run(self, jobs, list(cameras), seed):
+            grad[t] = g
+        return grad
+
+    def _replay(self, jobs: Sequence[tuple], cameras: Sequence[Camera], seed: int) -> list[tuple[int, np.ndarray]]:
+        """The backward replays of ``jobs`` (frame index t, its vertices [V, 3], and its image gradients
+        [C, H, W, 3] and [C, H, W], either None) through ``cameras``, with the call's ``seed``: each frame's
+        vertex gradient [V, 3], in the jobs' order. A frame's gradient depends only on its job, the cameras and
+        the seed (not on the other jobs), so any process may replay it (:mod:`render.replay`)."""
         state = self._ensure(cameras)
         w, h = state.size
-        grad = np.zeros_like(vertices, dtype=np.float32)
-        seed = self.next_seed()
         zeros = np.zeros((h, w, 4), np.float32)
-        passes = []
-        if grad_rgb is not None:
-            passes.append((False, self._rgb_integrator, grad_rgb))
-        if grad_alpha is not None:
-            passes.append((True, self._silhouette_integrator, grad_alpha))
-        for t in reversed(range(len(vertices))):
-            active = [(white, integ, g) for white, integ, g in passes if np.any(g[t])]
-            if not active:
-                continue
+        out = []
+        for t, frame, grad_rgb, grad_alpha in jobs:
+            passes = [(white, integ, g) for white, integ, g in ((False, self._rgb_integrator, grad_rgb),
+                                                                 (True, self._silhouette_integrator, grad_alpha))
+                      if g is not None]
             # one geometry update (BVH rebuild) per frame, shared by the colour and silhouette passes; the
             # update runs on the forward threads, the replays on the gradient's
-            x = self._set_positions(state, vertices[t], grad=True)
+            x = self._set_positions(state, frame, grad=True)
             backend.set_threads(self.config.threads)
-            for white, integrator, g in active:
+            for white, integrator, g in passes:
                 self._set_colors(state, white=white)
                 for c, camera in enumerate(cameras):
-                    if not np.any(g[t, c]):
+                    if not np.any(g[c]):
                         continue
                     self._set_camera(state, camera)
                     g_in = zeros.copy()
                     if white:
-                        g_in[..., 0] = g[t, c]  # white emitter: every colour channel equals coverage
+                        g_in[..., 0] = g[c]  # white emitter: every colour channel equals coverage
                     else:
-                        g_in[..., :3] = g[t, c]
+                        g_in[..., :3] = g[c]
                     integrator.render_backward(state.scene, state.params, self.mi.TensorXf(g_in),
                                                sensor=0, seed=seed + t * 131 + c, spp=0)
-            grad[t] = np.nan_to_num(np.asarray(self.dr.grad(x)).reshape(-1, 3), nan=0.0, posinf=0.0, neginf=0.0)
+            out.append((t, np.nan_to_num(np.asarray(self.dr.grad(x)).reshape(-1, 3), nan=0.0, posinf=0.0,
+                                         neginf=0.0)))
             self.dr.disable_grad(x)
             state.grad_handle = None
         self._set_colors(state, white=False)
-        return grad
+        return out
 
 
 class MeshRenderFunction(torch.autograd.Function):

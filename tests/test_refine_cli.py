@@ -390,6 +390,24 @@ def test_memory_estimate_refuses_absurd_jobs():
     assert estimate_memory_gb(1000, 200_000, 256, 128, 200) > 16
     # the regularised-only frames of long clips add their measured cost
     assert estimate_memory_gb(160, 200_000, 256, 128, 200, 16) > estimate_memory_gb(160, 200_000, 256, 128, 200) + 1.5
+    # each gradient-replay helper (render.replay) adds its measured footprint, only when refining
+    one = estimate_memory_gb(12, 5_000, 256, 128, 200, helpers=1) - estimate_memory_gb(12, 5_000, 256, 128, 200)
+    assert one == pytest.approx(0.45 + 500 * 5_000 / 1e9)
+    assert estimate_memory_gb(12, 5_000, 256, 128, 0, helpers=1) == estimate_memory_gb(12, 5_000, 256, 128, 0)
+
+
+def test_the_memory_estimate_counts_the_helpers_a_refinement_starts():
+    from refine.optimize import RefineConfig
+    from refine.pipeline import _replay_helpers
+    from render import replay
+    from render.renderer import RenderConfig
+
+    assert _replay_helpers(RefineConfig()) == replay.helper_count(RenderConfig(threads=1))  # at most 3: below 4 frames
+    assert _replay_helpers(RefineConfig(replay_helpers=2)) == 2
+    assert _replay_helpers(RefineConfig(replay_helpers=5, frames_per_iter=3)) == 2  # a step replays 3 frames
+    for none in (RefineConfig(iters=0, replay_helpers=2), RefineConfig(mode="retarget", replay_helpers=2),
+                 RefineConfig(deterministic=False, replay_helpers=2)):
+        assert _replay_helpers(none) == 0
 
 
 def test_help_documents_every_option():

@@ -6,7 +6,8 @@
 The clip is a held-out procedural creature (hexapod, seed 11, walking) rendered from the front; the raw
 frames come from the shipped network and the pose correction (or ``--checkpoint``, with or without the
 correction). Prints the seconds of set-up (graph, weights) and of the
-iterations, seconds per iteration, and the peak resident memory of the process (ru_maxrss).
+iterations, seconds per iteration, the peak resident memory of the process (ru_maxrss), that of each gradient-replay
+helper process (render.replay) and their sum.
 """
 
 from __future__ import annotations
@@ -56,9 +57,14 @@ def main() -> None:
     result = refiner.refine(raw, [View(default_camera(256, 256), video, masks)])
     total = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+    from render import replay
+
+    helpers = [round(mb / 1024, 2) for mb in replay.peak_rss_mb()]
     row = {"vertices": int(seq.vertices.shape[1]), "frames": args.frames, "size": args.size, "iters": args.iters,
            "setup_s": round(setup, 2), "refine_s": round(result.seconds, 1), "total_s": round(total, 1),
            "s_per_iter": round(result.seconds / max(1, len(result.history)), 3), "peak_rss_gb": round(peak, 2),
+           "helpers_peak_rss_gb": helpers, "total_peak_rss_gb": round(peak + sum(helpers), 2),
+           "frames_replayed_by_helpers": replay.replayed(),
            "stopped": result.stopped, "deterministic": args.deterministic, "overrides": json.loads(args.overrides),
            "checkpoint": str(args.checkpoint or SHIPPED_CHECKPOINT.name), "pose_correction": args.pose_correction,
            "escalation": [{"input_iou": round(st["input_iou"], 3), "kept": st["kept"]} for st in result.stages]}

@@ -1,0 +1,144 @@
+"""render.replay: a backward's frames replayed in helper processes give the same bits as in this one."""
+
+from __future__ import annotations
+
+import io
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from render import replay
+from render.camera import Camera, default_camera
+from render.errors import InputError
+from render.renderer import RenderConfig, Renderer
+
+
+def _scene(frames: int = 5):
+    s = trimesh.creation.icosphere(3, radius=0.35)
+    v = np.asarray(s.vertices, np.float32)
+    colors = (0.5 + 0.5 * np.sin(7 * v)).astype(np.float32)
+    moved = np.stack([v + np.float32(0.03 * t) * np.sin((3 + t) * v) for t in range(frames)]).astype(np.float32)
+    cameras = [default_camera(64, 64), Camera(position=(1.5, 0.3, 1.6), width=64, height=64)]
+    return moved, np.asarray(s.faces), colors, cameras
+
+
+def _gradient(renderer: Renderer, frames: np.ndarray, cameras, still: tuple[int, ...] = ()) -> np.ndarray:
+    """The vertex gradient of a loss on colour and coverage; the frames ``still`` get no image gradient."""
+    x = torch.tensor(frames, requires_grad=True)
+    out = renderer.render(x, cameras)
+    keep = torch.ones(len(frames))
+    keep[list(still)] = 0
+    ramp = torch.linspace(0, 1, 64)
+    loss = ((out.rgb * ramp[:, None, None]).sum((1, 2, 3, 4)) * keep).sum() + 0.3 * ((out.alpha ** 2).sum((1, 2, 3)) * keep).sum()
+    loss.backward()
+    return x.grad.numpy().copy()
+
+
+@pytest.fixture
+def helper():
+    """One ready helper (started afresh), closed after the test."""
+    replay.close()
+    assert replay.start(RenderConfig(threads=1, replay_helpers=1), timeout=60) == 1
+    yield
+    replay.close()
+
+
+def test_frames_replayed_by_a_helper_have_the_same_gradients_to_the_bit(helper):
+    frames, faces, colors, cameras = _scene()
+    here = _gradient(Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=0)), frames, cameras, (2,))
+    before = replay.replayed()
+    shared = _gradient(Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=1)), frames, cameras, (2,))
+    assert replay.replayed() - before == 2  # of the four frames with a gradient, the helper replayed two
+    assert np.array_equal(here, shared)
+    assert np.abs(here).max() > 0 and not here[2].any()
+    assert replay.peak_rss_mb()[0] > 0
+
+
+def test_a_helper_that_dies_is_replaced_by_this_process_with_one_warning_and_the_same_bits(helper):
+    frames, faces, colors, cameras = _scene(3)
+    alone = Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=0))
+    here, again = (_gradient(alone, frames, cameras) for _ in range(2))  # each call its own seed
+    replay._POOL.helpers[0].process.kill()
+    replay._POOL.helpers[0].process.wait()
+    renderer = Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=1))
+    with pytest.warns(RuntimeWarning, match="replay helper failed"):
+        after = _gradient(renderer, frames, cameras)
+    assert np.array_equal(here, after)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once only: later calls replay here without a word
+        assert np.array_equal(again, _gradient(renderer, frames, cameras))
+
+
+def test_a_helper_left_waiting_by_an_interrupted_call_is_replaced(helper):
+    """A call interrupted between sending a share and reading its answer (Ctrl-C in a notebook) leaves that answer
+    in the pipe; the next call must not read it as its own."""
+    frames, faces, colors, cameras = _scene(3)
+    renderer = Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=1))
+    job = (1, frames[1], None, np.ones((2, 64, 64), np.float32))
+    replay._POOL.helpers[0].send(renderer, [job], cameras, seed=5)  # never received
+    here = _gradient(Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=0)), frames, cameras)
+    assert replay.start(RenderConfig(threads=1, replay_helpers=1), timeout=60) == 1  # the replacement
+    before = replay.replayed()
+    assert np.array_equal(here, _gradient(renderer, frames, cameras))
+    assert replay.replayed() > before
+
+
+def test_shares_balance_the_passes_and_keep_the_first_job_here():
+    jobs = [(t, None, *(("c", "s") if t % 2 else (None, "s"))) for t in (5, 4, 3, 2, 1)]
+    shares = replay._shares(jobs, 2)
+    assert shares[0][0][0] == 5  # the frame the forward left in this process's scene
+    assert sorted(t for share in shares for t, *_ in share) == [1, 2, 3, 4, 5]
+    cost = [sum(g is not None for job in share for g in job[2:]) for share in shares]
+    assert abs(cost[0] - cost[1]) <= 1, cost
+
+
+def test_helpers_only_for_replays_on_one_thread_and_bad_counts_refused():
+    assert replay.helper_count(RenderConfig(threads=None)) == 0  # several threads: nothing to gain, nothing to keep
+    assert replay.helper_count(RenderConfig(threads=1, replay_helpers=0)) == 0
+    assert replay.helper_count(RenderConfig(threads=1, replay_helpers=2)) == 2
+    assert 0 <= replay.helper_count(RenderConfig(threads=1)) <= replay.MAX_DEFAULT_HELPERS
+    with pytest.raises(InputError):
+        RenderConfig(replay_helpers=-1)
+    from refine.optimize import RefineConfig, Refiner
+
+    with pytest.raises(InputError):
+        RefineConfig(replay_helpers=-2)
+    s = trimesh.creation.icosphere(1)
+    r = Refiner(np.asarray(s.vertices, np.float32), np.asarray(s.faces), np.full((len(s.vertices), 3), 0.5, np.float32),
+                RefineConfig(replay_helpers=0))
+    assert r.renderer.config.replay_helpers == 0 and r.renderer.config.threads == 1
+    assert Refiner(r.rest, r.faces, r.colors).renderer.config.replay_helpers is None
+
+
+def test_messages_keep_arrays_and_missing_ones():
+    stream = io.BytesIO()
+    arrays = [np.arange(6, dtype=np.float32).reshape(2, 3), None, np.array([[1, 2]], np.int32)]
+    replay._write(stream, {"frames": [3, 1]}, arrays)
+    stream.seek(0)
+    header, back = replay._read(stream)
+    assert header == {"frames": [3, 1]}
+    assert back[1] is None and np.array_equal(back[0], arrays[0]) and back[2].dtype == np.int32
+    with pytest.raises(EOFError):
+        replay._read(io.BytesIO(stream.getvalue()[:-3]))
+
+
+def test_a_refinement_with_a_helper_is_the_same_to_the_bit(helper):
+    from refine.optimize import RefineConfig, Refiner, View
+
+    s = trimesh.creation.icosphere(2, radius=0.3)
+    v = np.asarray(s.vertices, np.float32)
+    f, c = np.asarray(s.faces, np.int32), np.clip(0.5 + v / 0.6, 0, 1).astype(np.float32)
+    gt = np.stack([v, v + [0.06, 0.0, 0.0], v + [0.0, -0.06, 0.0], v + [0.03, 0.03, 0.0]]).astype(np.float32)
+    cam = default_camera(48, 48)
+    rgb, alpha = Renderer(f, c, RenderConfig(spp=8)).render_numpy(gt, cam, seed=1)
+    raw = np.repeat(v[None], 4, axis=0)
+    runs = {}
+    for helpers in (0, 1):
+        before = replay.replayed()
+        cfg = RefineConfig(iters=8, size=48, frames_per_iter=3, nodes=16, curriculum=0, replay_helpers=helpers)
+        runs[helpers] = Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])]).vertices
+        assert (replay.replayed() > before) == (helpers == 1)
+    assert np.array_equal(runs[0], runs[1]) and not np.array_equal(runs[0], raw)
