@@ -142,3 +142,34 @@ def test_a_refinement_with_a_helper_is_the_same_to_the_bit(helper):
         runs[helpers] = Refiner(v, f, c, cfg).refine(raw, [View(cam, rgb[:, 0], alpha[:, 0])]).vertices
         assert (replay.replayed() > before) == (helpers == 1)
     assert np.array_equal(runs[0], runs[1]) and not np.array_equal(runs[0], raw)
+
+
+def test_helpers_end_with_the_process_that_started_them_even_when_it_is_killed():
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = ("from render import replay\n"
+            "from render.renderer import RenderConfig\n"
+            "assert replay.start(RenderConfig(threads=1, replay_helpers=1), timeout=60) == 1\n"
+            "print(replay._POOL.helpers[0].process.pid, flush=True)\n"
+            "import time; time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    pid = int(parent.stdout.readline())
+    os.kill(pid, 0)  # the helper runs
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        try:  # reap it if it was ours (it is the killed parent's child: init reaps it)
+            os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            pass
+        time.sleep(0.1)
+    raise AssertionError("the helper outlived its parent")
