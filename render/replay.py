@@ -11,10 +11,12 @@ The helpers are ``python -m render.replay`` processes (not ``multiprocessing``, 
 the caller's main script: a user's script without a ``__main__`` guard would run again in each helper). They
 talk over their standard input and output in length-prefixed frames of a JSON header and ``.npy`` arrays (no
 pickles), ignore Ctrl-C (their own session; they end when their input closes, as when this process ends) and
-are started on the first backward that has at least two frames to replay; until a helper is ready, the frames
-are replayed here. Should a helper fail, its share is replayed here, with one warning.
+are started when a refinement starts (:func:`start`), or else on the first backward that has at least two frames
+to replay; until a helper is ready, the frames are replayed here. Should a helper fail, its share is replayed
+here, with one warning.
 
-``RenderConfig.replay_helpers`` sets their number (None: one per core but one; 0: none).
+``RenderConfig.replay_helpers`` sets their number (None: one per core but one, at most 3; 0: none). On this 2-core
+machine one helper took the refinement speed benchmark from 106-114 s to 81-85 s (docs/refinement.md, "Speed").
 """
 
 from __future__ import annotations
@@ -118,7 +120,7 @@ class _Helper:
 
     def send(self, renderer, jobs: Sequence[tuple], cameras: Sequence, seed: int) -> None:
         mesh = renderer.key != self.key
-        config = replace(renderer.config, threads=1, forward_threads=1, variant=renderer.mi.variant())
+        config = replace(renderer.config, threads=1, forward_threads=1, variant=renderer.mi.variant(), replay_helpers=0)
         header = {"key": renderer.key, "config": asdict(config), "cameras": [asdict(c) for c in cameras],
                   "seed": int(seed), "frames": [int(t) for t, *_ in jobs], "mesh": mesh}
         arrays = [renderer.faces, renderer.colors] if mesh else []
