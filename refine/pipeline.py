@@ -117,14 +117,14 @@ def estimate_memory_gb(frames: int, vertices: int, size: int, refine_size: int, 
 
 
 def _replay_helpers(rcfg: RefineConfig) -> int:
-    """The gradient-replay helpers a refinement of ``rcfg`` starts (:mod:`render.replay`): none without image terms;
-    at most one fewer than the frames a step renders."""
+    """The gradient-replay helpers a refinement of ``rcfg`` starts (:mod:`render.replay`): none without image terms
+    or on a GPU; at most one fewer than the frames a step renders."""
     from render import replay
     from render.renderer import RenderConfig
 
     if rcfg.iters == 0 or rcfg.mode != "reconstruct":
         return 0
-    render = RenderConfig(threads=1 if rcfg.deterministic else None,
+    render = RenderConfig(threads=1 if rcfg.deterministic else None, variant=rcfg.variant,
                           replay_helpers=None if rcfg.replay_helpers < 0 else rcfg.replay_helpers)
     return min(replay.helper_count(render), rcfg.frames_per_iter - 1)
 

@@ -72,6 +72,11 @@ class RenderConfig:
     None: one per core but one, at most 3; 0: none."""
 
     def __post_init__(self):
+        for name in ("spp", "sppc", "sppp", "sppi", "silhouette_sppc", "threads", "forward_threads", "seed",
+                     "replay_helpers"):
+            value = getattr(self, name)
+            if isinstance(value, np.integer):  # numpy's integers as Python's: Mitsuba's calls take only these
+                object.__setattr__(self, name, int(value))
         for name in ("spp", "sppp"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"render {name} must be >= 1, got {getattr(self, name)}")

@@ -31,6 +31,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from dataclasses import asdict, replace
@@ -51,7 +52,7 @@ def new_key() -> int:
 
 def _write(stream, header: dict, arrays: Sequence[np.ndarray | None] = ()) -> None:
     """One message: a JSON ``header`` and ``arrays`` (None kept as None), each part length-prefixed."""
-    parts = [json.dumps({**header, "arrays": [a is not None for a in arrays]}).encode()]
+    parts = [json.dumps({**header, "arrays": [a is not None for a in arrays]}, default=_plain).encode()]
     for a in arrays:
         if a is not None:
             buffer = io.BytesIO()
@@ -62,6 +63,13 @@ def _write(stream, header: dict, arrays: Sequence[np.ndarray | None] = ()) -> No
         stream.write(struct.pack("<Q", len(part)))
         stream.write(part)
     stream.flush()
+
+
+def _plain(value):
+    """JSON for numpy scalars and arrays in a header (a config or camera may hold them)."""
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(f"cannot send {type(value).__name__} to a replay helper")
 
 
 def _read_exact(stream, count: int) -> bytes:
@@ -93,8 +101,11 @@ class _Helper:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])  # the directory holding the ``render`` package
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self.log = tempfile.TemporaryFile()  # its standard error: the reason, should it end
-        self.process = subprocess.Popen([sys.executable, "-m", "render.replay"], stdin=subprocess.PIPE,
+        # its standard error (the reason, should it end), appended to whatever this process reads of it
+        self.log = tempfile.TemporaryFile(mode="a+b")
+        # -P: not the working directory first on the path, where a file of the user's named render.py would shadow
+        # this package
+        self.process = subprocess.Popen([sys.executable, "-P", "-m", "render.replay"], stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, stderr=self.log, env=env, start_new_session=True)
         self.ready = False
         self.busy = False  # sent a share and not yet read its answer (an interrupted call leaves it so)
@@ -140,15 +151,29 @@ class _Helper:
         return list(zip(header["frames"], arrays))
 
     def close(self) -> None:
-        try:
-            self.process.stdin.close()
-        except OSError:
-            pass
+        """End the helper: at once if it is busy (its answer is not wanted), else when it reads the end of its input."""
+        if self.busy:
+            self.process.kill()
+        for stream in (self.process.stdin, self.process.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
         try:
             self.process.wait(timeout=5)
         except subprocess.TimeoutExpired:
             self.process.kill()
             self.process.wait()
+        self.log.close()
+
+    def forget(self) -> None:
+        """In a forked child: drop this process's copies of the pipes, so that the helper still sees the end of its
+        input when the parent closes it or ends."""
+        for stream in (self.process.stdin, self.process.stdout):
+            try:
+                stream.close()  # (nothing is buffered: each message is flushed whole)
+            except (OSError, ValueError):
+                pass
 
 
 class _Pool:
@@ -157,16 +182,17 @@ class _Pool:
         self.broken = False
         self.pid = os.getpid()
         self.replayed = 0  # frames the helpers replayed
+        self.ended_peaks: list[float] = []  # the peak memory of the helpers that have ended, MB
 
     def usable(self, count: int) -> list[_Helper]:
         """The ready helpers among ``count`` (started here when missing; one left busy by an interrupted call is
         replaced: its answer would be out of step)."""
-        if self.pid != os.getpid():  # a forked child: the helpers are its parent's
+        if self.pid != os.getpid():  # a forked child: the helpers are its parent's (see _forked)
             self.helpers, self.pid = [], os.getpid()
         for i, helper in enumerate(self.helpers):
             if helper.busy:
-                helper.process.kill()
                 helper.close()
+                self.ended_peaks.append(helper.peak_rss_mb)
                 self.helpers[i] = _Helper()
         while len(self.helpers) < count:
             self.helpers.append(_Helper())
@@ -184,10 +210,20 @@ class _Pool:
         if self.pid == os.getpid():
             for helper in self.helpers:
                 helper.close()
+                self.ended_peaks.append(helper.peak_rss_mb)
         self.helpers = []
 
 
 _POOL = _Pool()
+
+
+def _forked() -> None:
+    for helper in _POOL.helpers:
+        helper.forget()
+    _POOL.helpers, _POOL.pid = [], os.getpid()
+
+
+os.register_at_fork(after_in_child=_forked)
 
 
 def close() -> None:
@@ -218,13 +254,26 @@ def start(config, timeout: float = 0.0, frames: int | None = None) -> int:
 atexit.register(_POOL.close)
 
 
+RECEIVE_SLACK_S = 120.0
+RECEIVE_FACTOR = 20.0
+"""A helper that has not answered ``RECEIVE_SLACK_S`` + ``RECEIVE_FACTOR`` times this process's own share's time
+after that share is taken for hung: it is ended, and its share replayed here."""
+
 MAX_DEFAULT_HELPERS = 3
 """Helpers at most by default: a refinement step replays 4 frames (each helper holds about 0.45 GB)."""
 
 
-def helper_count(config) -> int:
-    """The helpers a renderer of ``config`` uses: none unless its replays are on one thread on the CPU."""
+def helper_count(config, variant: str | None = None) -> int:
+    """The helpers a renderer of ``config`` uses with the Mitsuba ``variant`` (default: ``config.variant``, or the
+    one :func:`render.backend.mitsuba` picks): none unless its replays are on one thread on the CPU (an LLVM
+    variant)."""
     if config.threads != 1:
+        return 0
+    if variant is None:
+        from . import backend
+
+        variant = backend.mitsuba(config.variant).variant()
+    if not variant.startswith("llvm"):
         return 0
     if config.replay_helpers is not None:
         return int(config.replay_helpers)
@@ -233,8 +282,9 @@ def helper_count(config) -> int:
 
 
 def peak_rss_mb() -> list[float]:
-    """Each helper's peak resident memory in MB, as of its last answer."""
-    return [h.peak_rss_mb for h in _POOL.helpers]
+    """Each helper's peak resident memory in MB, as of its last answer: those that have ended (replaced or closed),
+    then those running."""
+    return _POOL.ended_peaks + [h.peak_rss_mb for h in _POOL.helpers]
 
 
 def _shares(jobs: Sequence[tuple], parts: int) -> list[list[tuple]]:
@@ -251,9 +301,19 @@ def _shares(jobs: Sequence[tuple], parts: int) -> list[list[tuple]]:
 
 def run(renderer, jobs: Sequence[tuple], cameras: Sequence, seed: int) -> list[tuple[int, np.ndarray]]:
     """:meth:`Renderer._replay` of ``jobs``, shared with the ready helpers (module docstring)."""
-    count = min(helper_count(renderer.config), len(jobs) - 1)
-    if count < 1 or _POOL.broken or not renderer.mi.variant().startswith("llvm"):
+    count = min(helper_count(renderer.config, renderer.mi.variant()), len(jobs) - 1)
+    if count < 1 or _POOL.broken or not _LOCK.acquire(blocking=False):  # another thread's call: replay here
         return renderer._replay(jobs, cameras, seed)
+    try:
+        return _run(renderer, jobs, cameras, seed, count)
+    finally:
+        _LOCK.release()
+
+
+_LOCK = threading.Lock()
+
+
+def _run(renderer, jobs: Sequence[tuple], cameras: Sequence, seed: int, count: int) -> list[tuple[int, np.ndarray]]:
     try:
         helpers = _POOL.usable(count)
     except (OSError, EOFError, ValueError, struct.error) as exc:  # a helper ended before it was ready
@@ -268,15 +328,20 @@ def run(renderer, jobs: Sequence[tuple], cameras: Sequence, seed: int) -> list[t
             try:
                 helper.send(renderer, share, cameras, seed)
                 sent.append((helper, share))
-            except (OSError, ValueError) as exc:
+            except (OSError, ValueError, TypeError) as exc:
                 _fail(exc)
                 shares[0] += share
+    began = time.monotonic()
     out = renderer._replay(shares[0], cameras, seed)
+    # a helper's share costs about as much as this one's: one that takes far longer has hung
+    patience = RECEIVE_SLACK_S + RECEIVE_FACTOR * (time.monotonic() - began)
     for helper, share in sent:
         try:
+            if not select.select([helper.process.stdout], [], [], patience)[0]:
+                raise TimeoutError(f"no answer in {patience:.0f} s")
             out += helper.receive()
             _POOL.replayed += len(share)
-        except (OSError, EOFError, RuntimeError, ValueError, struct.error) as exc:
+        except (OSError, EOFError, RuntimeError, ValueError, struct.error) as exc:  # TimeoutError is an OSError
             _fail(exc)
             out += renderer._replay(share, cameras, seed)
     return out

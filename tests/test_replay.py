@@ -95,8 +95,21 @@ def test_shares_balance_the_passes_and_keep_the_first_job_here():
     assert abs(cost[0] - cost[1]) <= 1, cost
 
 
+def test_numpy_numbers_in_the_settings_and_cameras_reach_the_helper(helper):
+    frames, faces, colors, cameras = _scene(3)
+    cameras = [Camera(position=(0.0, 0.0, 2.2), width=np.int64(64), height=np.int64(64)), cameras[1]]
+    here = _gradient(Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=0)), frames, cameras)
+    before = replay.replayed()
+    config = RenderConfig(spp=np.int64(2), seed=np.int64(0), threads=1, replay_helpers=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(here, _gradient(Renderer(faces, colors, config), frames, cameras))
+    assert replay.replayed() > before
+
+
 def test_helpers_only_for_replays_on_one_thread_and_bad_counts_refused():
     assert replay.helper_count(RenderConfig(threads=None)) == 0  # several threads: nothing to gain, nothing to keep
+    assert replay.helper_count(RenderConfig(threads=1), "cuda_ad_rgb") == 0  # a GPU replays in parallel itself
     assert replay.helper_count(RenderConfig(threads=1, replay_helpers=0)) == 0
     assert replay.helper_count(RenderConfig(threads=1, replay_helpers=2)) == 2
     assert 0 <= replay.helper_count(RenderConfig(threads=1)) <= replay.MAX_DEFAULT_HELPERS
@@ -165,7 +178,10 @@ def test_helpers_end_with_the_process_that_started_them_even_when_it_is_killed()
     while time.monotonic() < deadline:
         try:
             os.kill(pid, 0)
-        except ProcessLookupError:
+            with open(f"/proc/{pid}/stat") as stat:  # a zombie has ended (its reaper may be slow)
+                if stat.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    return
+        except (ProcessLookupError, FileNotFoundError):
             return
         try:  # reap it if it was ours (it is the killed parent's child: init reaps it)
             os.waitpid(pid, os.WNOHANG)
@@ -173,3 +189,30 @@ def test_helpers_end_with_the_process_that_started_them_even_when_it_is_killed()
             pass
         time.sleep(0.1)
     raise AssertionError("the helper outlived its parent")
+
+
+def test_a_forked_child_leaves_the_helpers_to_its_parent(helper):
+    """After os.fork the child drops its copies of the pipes, so a helper still sees the end of its input when the
+    parent closes it while the child lives (it would otherwise wait, and be killed, after 5 s); the parent's helper
+    keeps working."""
+    import os
+    import signal
+    import time
+
+    frames, faces, colors, cameras = _scene(3)
+    here = _gradient(Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=0)), frames, cameras)
+    pid = os.fork()
+    if pid == 0:  # the child: holds on for a while, reporting through its exit status only
+        ok = not replay._POOL.helpers and replay._POOL.pid == os.getpid()
+        time.sleep(30)
+        os._exit(0 if ok else 1)
+    try:
+        before = replay.replayed()
+        shared = _gradient(Renderer(faces, colors, RenderConfig(spp=2, threads=1, replay_helpers=1)), frames, cameras)
+        assert np.array_equal(here, shared) and replay.replayed() > before
+        helper_process = replay._POOL.helpers[0].process
+        replay.close()
+        assert helper_process.returncode == 0  # it ended on the end of its input, not killed after the wait
+    finally:
+        os.kill(pid, signal.SIGTERM)
+        os.waitpid(pid, 0)
