@@ -13,7 +13,6 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .errors import CameraError
 
@@ -90,6 +89,8 @@ class Camera:
         """
         if points.shape[-1] != 3:
             raise CameraError(f"points must have a trailing dimension of 3, got shape {tuple(points.shape)}")
+        import torch
+
         right, up, forward = (torch.as_tensor(b, dtype=points.dtype, device=points.device) for b in self.basis())
         rel = points - torch.as_tensor(self.position, dtype=points.dtype, device=points.device)
         depth = rel @ forward

@@ -5,7 +5,7 @@ per-vertex colour (``mesh_attribute``) over a black BSDF, so a pixel shows the c
 sees, antialiased, with no lighting. The silhouette (coverage in [0, 1]) is the same scene with white
 vertex colours.
 
-How gradients flow: :class:`MeshRenderFunction` is a ``torch.autograd.Function``. Its forward renders every
+How gradients flow: :class:`render.autograd.MeshRenderFunction` is a ``torch.autograd.Function``. Its forward renders every
 (frame, camera) pair without AD (the ``direct`` integrator, RGBA film: colour and coverage in one pass).
 Its backward replays each pair through ``direct_projective.render_backward``, which adds the boundary
 (visibility) term that plain ``prb`` lacks, with the incoming image gradient, and reads the vertex
@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-import torch
 
 from . import backend, replay
 from .camera import Camera
@@ -269,6 +268,8 @@ class Renderer:
         if vertices.ndim == 2:
             vertices = vertices[None]
         cameras = [cameras] if isinstance(cameras, Camera) else list(cameras)
+        from .autograd import MeshRenderFunction  # torch, loaded only here: a replay helper needs none
+
         rgb, alpha = MeshRenderFunction.apply(vertices, self, tuple(cameras))
         return RenderOutput(rgb, alpha)
 
@@ -325,30 +326,6 @@ class Renderer:
         return out
 
 
-class MeshRenderFunction(torch.autograd.Function):
-    """torch op: vertices [T, V, 3] -> (rgb [T, C, H, W, 3], alpha [T, C, H, W]); see the module docstring."""
-
-    @staticmethod
-    def forward(ctx, vertices: torch.Tensor, renderer: Renderer, cameras: tuple):
-        ctx.set_materialize_grads(False)
-        v = vertices.detach().cpu().numpy().astype(np.float32)
-        rgb, alpha = renderer.render_numpy(v, cameras, _keep_last_for_backward=ctx.needs_input_grad[0])
-        ctx.renderer, ctx.cameras = renderer, cameras
-        ctx.save_for_backward(vertices)
-        return (torch.from_numpy(rgb).to(vertices.device, vertices.dtype),
-                torch.from_numpy(alpha).to(vertices.device, vertices.dtype))
-
-    @staticmethod
-    def backward(ctx, grad_rgb, grad_alpha):
-        (vertices,) = ctx.saved_tensors
-        if grad_rgb is None and grad_alpha is None:
-            return None, None, None
-        v = vertices.detach().cpu().numpy().astype(np.float32)
-        as_np = (lambda g: None if g is None else g.detach().cpu().numpy().astype(np.float32))
-        grad = ctx.renderer._backward(v, ctx.cameras, as_np(grad_rgb), as_np(grad_alpha))
-        return torch.from_numpy(grad).to(vertices.device, vertices.dtype), None, None
-
-
 def render_wrapped(renderer: Renderer, vertices: torch.Tensor, camera: Camera, silhouette: bool = False,
                    spp: int | None = None) -> torch.Tensor:
     """One frame, one camera, through ``dr.wrap`` and ``mi.render`` with AD (the reference bridge).
@@ -372,3 +349,11 @@ def render_wrapped(renderer: Renderer, vertices: torch.Tensor, camera: Camera, s
         return image[..., :3]
 
     return _render(vertices.reshape(-1))
+
+
+def __getattr__(name: str):
+    if name == "MeshRenderFunction":  # where it was defined before it moved to render.autograd
+        from .autograd import MeshRenderFunction
+
+        return MeshRenderFunction
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -216,3 +216,18 @@ def test_a_forked_child_leaves_the_helpers_to_its_parent(helper):
     finally:
         os.kill(pid, signal.SIGTERM)
         os.waitpid(pid, 0)
+
+
+def test_a_helper_needs_no_torch():
+    """What a helper imports (render.replay's _serve: render.camera and render.renderer) leaves torch unloaded: 0.19 GB
+    less for each helper, and a quicker start; the renderer's torch operation lives in render.autograd."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import render.replay, render.camera, render.renderer\n"
+            "print('torch' in sys.modules)\n"
+            "from render.renderer import MeshRenderFunction\n"
+            "print(MeshRenderFunction.__module__, 'torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "render.autograd", "True"]
