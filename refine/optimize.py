@@ -368,6 +368,14 @@ class RefineConfig:
             if (name.startswith(("w_", "lr")) or name == "arap_robust") and not (math.isfinite(value) and value >= 0):
                 raise InputError(f"{name} must be finite and >= 0, got {value}")
 
+    def render_config(self):
+        """The renderer's settings (:class:`render.renderer.RenderConfig`) for this refinement."""
+        from render.renderer import RenderConfig
+
+        return RenderConfig(spp=self.spp, seed=self.seed, variant=self.variant, color_boundary=self.color_boundary,
+                            threads=1 if self.deterministic else None,
+                            replay_helpers=None if self.replay_helpers < 0 else self.replay_helpers)
+
     def extra_frames(self, num_frames: int) -> int:
         """Regularised-only frames per step for a clip of ``num_frames`` (resolves ``regularized_frames=-1``)."""
         wanted = self.regularized_frames if self.regularized_frames >= 0 else (
@@ -472,16 +480,9 @@ class Refiner:
     @property
     def renderer(self):
         if self._renderer is None:
-            from render.renderer import RenderConfig, Renderer
+            from render.renderer import Renderer
 
-            self._renderer = Renderer(self.faces, self.colors, RenderConfig(spp=self.config.spp, seed=self.config.seed,
-                                                                            variant=self.config.variant,
-                                                                            color_boundary=self.config.color_boundary,
-                                                                            threads=1 if self.config.deterministic
-                                                                            else None,
-                                                                            replay_helpers=None
-                                                                            if self.config.replay_helpers < 0
-                                                                            else self.config.replay_helpers))
+            self._renderer = Renderer(self.faces, self.colors, self.config.render_config())
         return self._renderer
 
     def _targets(self, views: list[View], num_frames: int):
@@ -539,7 +540,7 @@ class Refiner:
             from render import replay
 
             # the replay helpers start while the graph and the start are made
-            replay.start(self.renderer.config, frames=self.config.frames_per_iter)
+            replay.start(self.renderer.config, frames=self.config.frames_per_iter, variant=self.renderer.mi.variant())
         with deterministic_torch(self.config.deterministic):
             result = self._refine(self.weld.reduce(raw), views, callback)
         result.vertices = self.weld.expand(result.vertices)

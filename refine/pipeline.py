@@ -120,13 +120,10 @@ def _replay_helpers(rcfg: RefineConfig) -> int:
     """The gradient-replay helpers a refinement of ``rcfg`` starts (:mod:`render.replay`): none without image terms
     or on a GPU; at most one fewer than the frames a step renders."""
     from render import replay
-    from render.renderer import RenderConfig
 
     if rcfg.iters == 0 or rcfg.mode != "reconstruct":
         return 0
-    render = RenderConfig(threads=1 if rcfg.deterministic else None, variant=rcfg.variant,
-                          replay_helpers=None if rcfg.replay_helpers < 0 else rcfg.replay_helpers)
-    return min(replay.helper_count(render), rcfg.frames_per_iter - 1)
+    return replay.helper_count(rcfg.render_config(), frames=rcfg.frames_per_iter)
 
 
 def _decode(path: Path, size: tuple[int, int], fps: float, max_frames: int, track,

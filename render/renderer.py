@@ -275,7 +275,6 @@ class Renderer:
 
     def _backward(self, vertices: np.ndarray, cameras: Sequence[Camera], grad_rgb: np.ndarray | None,
                   grad_alpha: np.ndarray | None) -> np.ndarray:
-        self._ensure(cameras)
         seed = self.next_seed()
         jobs = []  # the frames with a gradient, last to first (the forward left the last one in the scene)
         for t in reversed(range(len(vertices))):

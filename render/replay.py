@@ -191,8 +191,7 @@ class _Pool:
             self.helpers, self.pid = [], os.getpid()
         for i, helper in enumerate(self.helpers):
             if helper.busy:
-                helper.close()
-                self.ended_peaks.append(helper.peak_rss_mb)
+                self._end(helper)
                 self.helpers[i] = _Helper()
         while len(self.helpers) < count:
             self.helpers.append(_Helper())
@@ -206,11 +205,14 @@ class _Pool:
             helper.poll_ready(max(0.0, deadline - time.monotonic()))
         return sum(h.ready for h in self.helpers[:count])
 
+    def _end(self, helper: _Helper) -> None:
+        helper.close()
+        self.ended_peaks.append(helper.peak_rss_mb)
+
     def close(self) -> None:
         if self.pid == os.getpid():
             for helper in self.helpers:
-                helper.close()
-                self.ended_peaks.append(helper.peak_rss_mb)
+                self._end(helper)
         self.helpers = []
 
 
@@ -237,11 +239,10 @@ def replayed() -> int:
     return _POOL.replayed
 
 
-def start(config, timeout: float = 0.0, frames: int | None = None) -> int:
-    """Start the helpers a renderer of ``config`` would use (:func:`helper_count`; with backward calls of at most
-    ``frames`` frames, at most one fewer), so that they are ready by its first backward; wait up to ``timeout``
-    seconds for them. Returns the number ready."""
-    count = helper_count(config) if frames is None else min(helper_count(config), frames - 1)
+def start(config, timeout: float = 0.0, frames: int | None = None, variant: str | None = None) -> int:
+    """Start the helpers a renderer of ``config`` would use (:func:`helper_count`), so that they are ready by its
+    first backward; wait up to ``timeout`` seconds for them. Returns the number ready."""
+    count = helper_count(config, variant, frames)
     if count < 1 or _POOL.broken:
         return 0
     try:
@@ -263,11 +264,11 @@ MAX_DEFAULT_HELPERS = 3
 """Helpers at most by default: a refinement step replays 4 frames (each helper holds about 0.45 GB)."""
 
 
-def helper_count(config, variant: str | None = None) -> int:
+def helper_count(config, variant: str | None = None, frames: int | None = None) -> int:
     """The helpers a renderer of ``config`` uses with the Mitsuba ``variant`` (default: ``config.variant``, or the
-    one :func:`render.backend.mitsuba` picks): none unless its replays are on one thread on the CPU (an LLVM
-    variant)."""
-    if config.threads != 1:
+    one :func:`render.backend.mitsuba` picks) for backward calls of at most ``frames`` frames (at most one fewer
+    than those): none unless its replays are on one thread on the CPU (an LLVM variant)."""
+    if config.threads != 1 or (frames is not None and frames < 2):
         return 0
     if variant is None:
         from . import backend
@@ -276,9 +277,11 @@ def helper_count(config, variant: str | None = None) -> int:
     if not variant.startswith("llvm"):
         return 0
     if config.replay_helpers is not None:
-        return int(config.replay_helpers)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return max(0, min(MAX_DEFAULT_HELPERS, cores - 1))
+        count = int(config.replay_helpers)
+    else:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        count = max(0, min(MAX_DEFAULT_HELPERS, cores - 1))
+    return count if frames is None else min(count, frames - 1)
 
 
 def peak_rss_mb() -> list[float]:
@@ -301,7 +304,7 @@ def _shares(jobs: Sequence[tuple], parts: int) -> list[list[tuple]]:
 
 def run(renderer, jobs: Sequence[tuple], cameras: Sequence, seed: int) -> list[tuple[int, np.ndarray]]:
     """:meth:`Renderer._replay` of ``jobs``, shared with the ready helpers (module docstring)."""
-    count = min(helper_count(renderer.config, renderer.mi.variant()), len(jobs) - 1)
+    count = helper_count(renderer.config, renderer.mi.variant(), len(jobs))
     if count < 1 or _POOL.broken or not _LOCK.acquire(blocking=False):  # another thread's call: replay here
         return renderer._replay(jobs, cameras, seed)
     try:
