@@ -122,3 +122,30 @@ def test_check_output_dir_skips_empty_inputs_and_refuses_folders_holding_them(tm
         check_output_dir(tmp_path / "in.mp4", overwrite=True)
     with pytest.raises(OutputError, match="writable folder"):
         check_output_dir(tmp_path / "in.mp4" / "out")
+
+
+def test_output_dir_refuses_an_empty_name_the_working_folder_and_its_parents(tmp_path, monkeypatch):
+    """``--out ""`` or ``--out .`` with --overwrite once replaced the working folder (and deleted what it held);
+    ``--out ..`` failed with a traceback and left a folder behind."""
+    from render.errors import OutputError
+    from render.io.atomic import atomic_dir, check_output_dir
+
+    work = tmp_path / "box" / "work"
+    work.mkdir(parents=True)
+    (work / "keep.txt").write_text("data")
+    monkeypatch.chdir(work)
+    for name in ("", " ", ".", "..", str(tmp_path), "/", "../work", "sub/../.."):
+        with pytest.raises(OutputError, match="empty|working folder"):
+            with atomic_dir(name, overwrite=True) as tmp:
+                (tmp / "x").write_text("new")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["box", "keep.txt", "work"]  # nothing left or replaced
+    (tmp_path / "home" / "user").mkdir(parents=True)
+    monkeypatch.setenv("HOME", str(tmp_path / "home" / "user"))
+    for name in (tmp_path / "home" / "user", tmp_path / "home"):
+        with pytest.raises(OutputError, match="home folder"):
+            check_output_dir(name, overwrite=True)
+    assert check_output_dir(tmp_path / "home" / "user" / "out", overwrite=True) == tmp_path / "home" / "user" / "out"
+    assert check_output_dir("out/../out2") == work / "out2"  # '..' resolved: the folder's name is out2
+    with atomic_dir("out/../out2") as tmp:
+        (tmp / "x").write_text("new")
+    assert (work / "out2" / "x").read_text() == "new"

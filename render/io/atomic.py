@@ -47,14 +47,25 @@ def check_output_dir(path: str | os.PathLike, overwrite: bool = False,
                      inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
     """Refuse (:class:`OutputError`) an output folder that :func:`atomic_dir` could not or must not replace:
     one that exists without ``overwrite``, an existing file, one that holds (or is) one of ``inputs``
-    (replacing it would delete them), or one whose nearest existing parent is not a writable folder.
-    Commands call it before their work starts. Returns the absolute path."""
-    path = Path(path).absolute()
+    (replacing it would delete them), the working folder, the home folder or a folder that holds either, or one
+    whose nearest existing parent is not a writable folder. Commands call it before their work starts. Returns the
+    absolute path, with ``.`` and ``..`` resolved (``out/..`` names the folder that holds ``out``)."""
+    if not str(path).strip():
+        raise OutputError("the output folder's name is empty")
+    path = Path(os.path.abspath(path))
+    real = path.resolve()
+    for name, protected in (("working folder", Path.cwd), ("home folder", Path.home)):
+        try:
+            protected = protected().resolve()
+        except (OSError, RuntimeError):  # no working folder (deleted) or no home to be found
+            continue
+        if real == protected or real in protected.parents:
+            what = f"is the {name}" if real == protected else f"holds the {name} {protected}"
+            raise OutputError(f"output {path} {what}; replacing it would delete it (choose another --out)")
     if path.exists() and not overwrite:
         raise OutputError(f"output {path} exists; pass --overwrite to replace it")
     if path.exists() and not path.is_dir():
         raise OutputError(f"output {path} exists and is not a folder")
-    real = path.resolve()
     for item in inputs:
         if not item:  # None or '' (not the current folder)
             continue
