@@ -348,6 +348,8 @@ class RefineConfig:
                 raise InputError(f"perceptual weights not found: {path}")
         if self.start not in ("raw", "static", "auto"):
             raise InputError(f"start must be 'raw', 'static' or 'auto', got {self.start!r}")
+        if not 0 <= self.curriculum <= 1:
+            raise InputError(f"curriculum must lie in [0, 1] (a fraction of the iterations), got {self.curriculum}")
         if not 0 <= self.start_margin <= 1:
             raise InputError(f"start_margin must lie in [0, 1], got {self.start_margin}")
         if not isinstance(self.start_depth, bool):

@@ -126,6 +126,23 @@ def _replay_helpers(rcfg: RefineConfig) -> int:
     return replay.helper_count(rcfg.render_config(), frames=rcfg.frames_per_iter)
 
 
+def camera_sight(vertices: np.ndarray, camera: Camera) -> tuple[float, int]:
+    """How ``camera`` sees the mesh ``vertices`` [V, 3]: the width in pixels of the mesh's bounding sphere at its
+    distance (NaN where the distance is not a finite number), and how many vertices lie in front of it inside its
+    image."""
+    v = np.asarray(vertices, np.float64)
+    lo, hi = v.min(0), v.max(0)
+    position = np.asarray(camera.position, np.float64)
+    with np.errstate(all="ignore"):  # a camera at 1e300: its numbers overflow, and the width says so
+        distance = float(np.linalg.norm((lo + hi) / 2 - position))
+        wide = 2 * camera.focal_px * 0.5 * float(np.linalg.norm(hi - lo)) / distance
+        rel = (v - position) @ np.stack(camera.basis()).T  # right, up, forward
+        u = 0.5 * camera.width + camera.focal_px * rel[:, 0] / rel[:, 2]
+        w = 0.5 * camera.height - camera.focal_px * rel[:, 1] / rel[:, 2]
+        inside = (rel[:, 2] > 0) & (u >= 0) & (u < camera.width) & (w >= 0) & (w < camera.height)
+    return (wide if math.isfinite(distance) else math.nan), int(inside.sum())
+
+
 def _decode(path: Path, size: tuple[int, int], fps: float, max_frames: int, track,
             allow_empty: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Stream-decode one video into uint8 frames [T, H, W, 3] and masks [T, H, W]."""
@@ -399,6 +416,11 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
                              "shorter clip) or a decimated mesh")
         lap("decode")
 
+        for i, (camera, _, _) in enumerate(inputs.views):  # the cameras of --camera, at the refinement's size
+            wide = camera_sight(mesh.vertices, scaled_camera(camera, rcfg.size))[0] if camera else math.inf
+            if not wide >= 1:  # (NaN too) a camera too far to see the mesh: nothing to fit, or to align
+                raise CameraError(f"camera {i} is so far from the mesh that it would be under a pixel wide in its "
+                                  f"image; check --camera (its position is in the mesh's coordinates)")
         norm = Normalization.fit(mesh.vertices)
         rest = norm.apply(mesh.vertices).astype(np.float32)
         views: list[View] = []
@@ -427,6 +449,11 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
                                       f"(silhouette IoU {after:.2f}); check the mesh, the camera and the masks")
             lap("align")
         aligned = similarity.apply(rest)
+        for i, view in enumerate(views):
+            if not camera_sight(aligned, view.camera)[1]:
+                hint = "" if i or config.align == "on" else " or --align on"
+                raise CameraError(f"camera {i} sees none of the mesh (no vertex lies in front of it inside its "
+                                  f"image); check --camera{hint}")
 
         # feed-forward prediction (the input view: the first video)
         from feedforward.predict import DEFAULT_INTERPOLATE, DEFAULT_POSE_CORRECTION, MotionPredictor

@@ -24,6 +24,10 @@ DEFAULT_SIZE = 256
 """Default image width and height in pixels."""
 MAX_SIZE = 8192
 """Largest accepted image side."""
+MAX_COORDINATE = 1e12
+"""Largest accepted size of a camera coordinate (beyond it the camera's arithmetic loses its digits)."""
+MIN_FILE_SIZE = 16
+"""The least width and height of a camera read from a file (the input videos are read at its size)."""
 
 
 @dataclass(frozen=True)
@@ -45,13 +49,20 @@ class Camera:
         for name in ("position", "target", "up"):
             value = getattr(self, name)
             try:
+                if any(isinstance(x, bool) for x in value):
+                    raise TypeError  # JSON's true is not the number 1
                 vec = tuple(float(x) for x in value)
             except (TypeError, ValueError):
                 raise CameraError(f"camera {name} must be three numbers, got {value!r}") from None
             if len(vec) != 3 or not all(math.isfinite(x) for x in vec):
                 raise CameraError(f"camera {name} must be three finite numbers, got {value!r}")
+            if max(abs(x) for x in vec) > MAX_COORDINATE:
+                raise CameraError(f"camera {name} must be three numbers of at most {MAX_COORDINATE:g} in size, got "
+                                  f"{value!r}")
             object.__setattr__(self, name, vec)
         try:
+            if any(isinstance(x, bool) for x in (self.fov_deg, self.width, self.height)):
+                raise TypeError
             fov, width, height = float(self.fov_deg), int(self.width), int(self.height)
         except (TypeError, ValueError):
             raise CameraError("camera fov_deg, width and height must be numbers") from None
@@ -183,7 +194,12 @@ def load_cameras(path: str | Path) -> list[Camera]:
     items = data if isinstance(data, list) else [data]
     if not items:
         raise CameraError(f"camera file {path} holds an empty list")
-    return [Camera.from_dict(item) for item in items]
+    cameras = [Camera.from_dict(item) for item in items]
+    for i, cam in enumerate(cameras):
+        if min(cam.width, cam.height) < MIN_FILE_SIZE:
+            raise CameraError(f"camera {i} of {path} is {cam.width}x{cam.height} pixels; the videos are read at the "
+                              f"camera's size, which must be at least {MIN_FILE_SIZE} pixels a side")
+    return cameras
 
 
 def save_cameras(path: str | Path, cameras: list[Camera]) -> None:

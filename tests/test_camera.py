@@ -33,6 +33,12 @@ def test_json_round_trip_one_and_many(tmp_path):
     ('{"position": [0, 2, 0], "up": [0, 1, 0]}', "parallel"),
     ('{"position": [0, "a", 1]}', "three"),
     ('{"position": [0, NaN, 1]}', "finite"),
+    ('{"position": [0, true, 1]}', "three numbers"),
+    ('{"position": [0, 0, 1e308]}', "at most 1e\\+12"),
+    ('{"position": [0, 0, 1], "fov_deg": true}', "must be numbers"),  # once read as 1 degree
+    ('{"position": [0, 0, 1], "width": true}', "must be numbers"),  # once read as 1 pixel
+    ('{"position": [0, 0, 1], "width": 1, "height": 1}', "at least 16 pixels"),
+    ('[{"position": [0, 0, 1]}, {"position": [0, 0, 1], "height": 8}]', "camera 1 .* at least 16"),
     ('"camera"', "JSON object"),
 ])
 def test_bad_camera_files(tmp_path, text, message):

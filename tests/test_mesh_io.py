@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pygltflib as gl
 import pytest
@@ -235,7 +237,7 @@ def test_normals_and_normalisation():
 
 
 @pytest.mark.parametrize("case", ["missing", "directory", "suffix", "garbage_glb", "truncated_glb", "garbage_obj",
-                                  "no_faces", "nan", "out_of_range", "empty_ply"])
+                                  "random_obj", "no_faces", "nan", "float32_overflow", "out_of_range", "empty_ply"])
 def test_bad_mesh_files_raise_one_line_mesh_errors(tmp_path, case):
     v, f = _tetra()
     path = tmp_path / "m.glb"
@@ -255,12 +257,20 @@ def test_bad_mesh_files_raise_one_line_mesh_errors(tmp_path, case):
     elif case == "garbage_obj":
         path = tmp_path / "m.obj"
         path.write_bytes(b"\x00\xff\xfe not an obj")
+    elif case == "random_obj":  # not UTF-8: trimesh guesses its encoding (with charset-normalizer)
+        path = tmp_path / "m.obj"
+        path.write_bytes(np.random.default_rng(0).bytes(4000))
     elif case == "no_faces":
         path = tmp_path / "m.obj"
         path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     elif case == "nan":
         path = tmp_path / "m.obj"
         path.write_text("v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    elif case == "float32_overflow":  # finite in the file, infinite as float32: once warned on stderr first
+        path = tmp_path / "m.ply"
+        path.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                        "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                        "0 0 0\n1e39 0 0\n0 1 0\n3 0 1 2\n")
     elif case == "out_of_range":
         bad = f.copy()
         bad[0, 0] = 40
@@ -268,9 +278,13 @@ def test_bad_mesh_files_raise_one_line_mesh_errors(tmp_path, case):
     elif case == "empty_ply":
         path = tmp_path / "m.ply"
         path.write_bytes(b"")
-    with pytest.raises(MeshError) as info:
-        load_mesh(path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(MeshError) as info:
+            load_mesh(path)
     assert "\n" not in str(info.value) and str(info.value)
+    assert "ModuleNotFoundError" not in str(info.value)
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)]
 
 
 def test_mesh_container_validates():

@@ -479,6 +479,9 @@ def test_regularized_frames_reach_frames_outside_the_batch():
                 {"flow_scale_px": float("nan")}, {"w_flow": -1.0}):
         with pytest.raises(InputError):
             RefineConfig(**bad)
+    for bad in (2.0, -0.1, float("nan")):  # once accepted (NaN acted as 0)
+        with pytest.raises(InputError, match="curriculum"):
+            RefineConfig(curriculum=bad)
 
 
 def test_divergence_guard_restores_best(monkeypatch):

@@ -289,6 +289,9 @@ BAD = [
     (["{video}", "--mesh", "{mesh}", "--mode", "retarget", "--pose-depth"], "pose-depth is part of the pose"),
     (["{video}", "--mesh", "{mesh}", "--fps", "-1"], "fps"),
     (["{video}", "--mesh", "{mesh}", "--camera", "{corrupt}"], "camera"),
+    (["{video}", "--mesh", "{mesh}", "--camera", "{far_cam}"], "under a pixel"),  # once a traceback in alignment
+    (["{video}", "--mesh", "{mesh}", "--camera", "{away_cam}", "--align", "off"], "sees none of the mesh"),
+    (["{video}", "--mesh", "{mesh}", "--curriculum", "2"], "curriculum"),
     (["{video}", "{video}", "--mesh", "{mesh}"], "camera"),
     (["{video}", "--mesh", "{mesh}", "--max-frames", "2"], "more than --max-frames"),
     (["{video}", "--mesh", "{mesh}", "--max-memory-gb", "0.0001"], "GB"),
@@ -323,12 +326,17 @@ def test_bad_input_one_line_and_exit_2(tiny, tmp_path, capsys, argv, message):
     nan_mesh.write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
     flat = tmp_path / "flat.obj"  # one triangle on a line
     flat.write_text("v 0 0 0\nv 1 1 1\nv 2 2 2\nf 1 2 3\n")
+    centre = load_mesh(tiny / "ball.ply").vertices.mean(axis=0)
+    far_cam, away_cam = tmp_path / "far.json", tmp_path / "away.json"
+    save_cameras(far_cam, [Camera(position=tuple(centre + [0, 0, 1e9]), target=tuple(centre), width=SIZE, height=SIZE)])
+    save_cameras(away_cam, [Camera(position=tuple(centre + [0, 0, 30.8]), target=tuple(centre + [0, 0, 60]),
+                                   width=SIZE, height=SIZE)])  # the default camera's place, looking away
     not_a_report = tmp_path / "other"
     not_a_report.mkdir()
     (not_a_report / "report.json").write_text('{"frames": 3}')
     values = {"mesh": tiny / "ball.ply", "video": tiny / "ball.mp4", "corrupt": corrupt, "black": black,
               "nan_mesh": nan_mesh, "missing_dir": tmp_path / "nope", "tmp": tmp_path, "flat": flat,
-              "not_a_report": not_a_report}
+              "not_a_report": not_a_report, "far_cam": far_cam, "away_cam": away_cam}
     args = [a.format(**values) for a in argv]
     out = tmp_path / "out"
     if args[0] != "compare":

@@ -285,15 +285,21 @@ def load_mesh(path: str | Path) -> Mesh:
 
 
 def _load_with_trimesh(path: Path) -> Mesh:
+    import warnings
+
     import trimesh
 
-    try:
-        loaded = trimesh.load(str(path), process=False, maintain_order=True, force="mesh")
-    except Exception as exc:  # trimesh raises many unrelated types on corrupt files
-        raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}".rstrip(": ")) from None
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise MeshError(f"cannot read mesh {path}: no triangle geometry found (no faces)")
-    vertices = np.asarray(loaded.vertices, np.float32)
+    # numbers beyond float32 (or garbage read as numbers) warn while they are cast; the Mesh's own check then
+    # says in one line that they are not finite
+    with warnings.catch_warnings(), np.errstate(over="ignore", invalid="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            loaded = trimesh.load(str(path), process=False, maintain_order=True, force="mesh")
+        except Exception as exc:  # trimesh raises many unrelated types on corrupt files
+            raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}".rstrip(": ")) from None
+        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+            raise MeshError(f"cannot read mesh {path}: no triangle geometry found (no faces)")
+        vertices = np.asarray(loaded.vertices, np.float32)
     faces = np.asarray(loaded.faces, np.int64).reshape(-1, 3)
     colors = None
     visual = loaded.visual
