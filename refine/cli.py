@@ -19,19 +19,18 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
+# the standard library and render's light modules only: numpy, torch and the rest are imported where they are used,
+# after run_cli has set up Ctrl-C (render.interrupts)
 from render.console import OneLineParser, add_dataclass_options, make_console, run_cli
 from render.errors import InputError
-from render.io.export import load_npz
-
-from .optimize import RefineConfig
-from .pipeline import CommandConfig, run
 
 _REFINE_SKIP = ("variant",)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .optimize import RefineConfig
+    from .pipeline import CommandConfig
+
     parser = OneLineParser(prog="refine", description=__doc__.split("\n\n")[0],
                            epilog="Run 'refine compare --help' for the comparison. " + __doc__.split("\n\n")[2],
                            formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -81,6 +80,10 @@ def _report(out: Path) -> dict:
 def compare(outputs: list[str]) -> dict:
     """The comparison behind ``refine compare``: per entry the input-view metrics and timings, and the
     mean / max vertex distance between the two sequences (in the mesh's units)."""
+    import numpy as np
+
+    from render.io.export import load_npz
+
     paths = [Path(p) for p in outputs]
     for p in paths:
         if not p.is_dir():
@@ -144,6 +147,9 @@ def compare_main(argv: list[str]) -> int:
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "compare":
         return compare_main(argv[1:])
+    from .optimize import RefineConfig
+    from .pipeline import CommandConfig, run
+
     args = vars(build_parser().parse_args(argv))
     videos, mesh = args.pop("videos"), args.pop("mesh")
     command = CommandConfig(**{k: args.pop(k) for k in list(args) if k in CommandConfig.__dataclass_fields__})

@@ -44,18 +44,29 @@ def progress(console, quiet: bool = False) -> Iterator[Callable[[Iterable[T], in
 def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> int:
     """Run ``main``; a project error or a bad option becomes one line on stderr and exit code 2.
 
+    Ctrl-C is one line and exit code 130, also where a library wrapped the KeyboardInterrupt into another error
+    (Dr.Jit's custom operations raise a RuntimeError caused by it); one that lands inside an import is taken once the
+    import is done (:mod:`render.interrupts`), so ``main`` should import what it needs itself. With ``argv`` None (the
+    process's own command line), Ctrl-C is ignored once the command is over, while the process exits.
+
     Also flushes denormal floats to zero for the process: filtered images that are mostly black produce
     them, and they made torch's convolutions about 10x slower (0.32 s against 0.031 s per perceptual
     distance at 128 px, measured)."""
-    import torch
+    from .interrupts import deferred_during_imports, ignore_further
 
-    torch.set_flush_denormal(True)
+    own = argv is None
     try:
-        return main(sys.argv[1:] if argv is None else argv) or 0
+        with deferred_during_imports(then_ignore=own):
+            import torch
+
+            torch.set_flush_denormal(True)
+            return main(sys.argv[1:] if own else argv) or 0
     except Mesh4DError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        if own:
+            ignore_further()  # a second Ctrl-C while this one is reported
         print("interrupted: no output was written", file=sys.stderr)
         return 130
     except MemoryError:
@@ -71,6 +82,24 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
         where = "".join(f"{name}: " for name in (exc.filename, exc.filename2) if name)
         print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # last: a wrapped interrupt, else the traceback
+        if not _interrupted(exc):
+            raise
+        if own:
+            ignore_further()
+        print("interrupted: no output was written", file=sys.stderr)
+        return 130
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused by a KeyboardInterrupt (through its chain of causes and contexts)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def field_docs(cls) -> dict[str, str]:

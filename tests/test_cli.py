@@ -28,7 +28,7 @@ def test_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
     result = run(EXAMPLE, "--out", out, "--size", 48, "--spp", 2, "--fps", 6, "--quiet")
     assert result.returncode == 0, result.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["animation.glb", "config.json", "sequence.npz", "views.mp4"]
+    assert sorted(p.name for p in out.iterdir()) == [".mesh4d-output", "animation.glb", "config.json", "sequence.npz", "views.mp4"]
     source = load_animation(EXAMPLE, fps=6)
     with np.load(out / "sequence.npz") as data:
         np.testing.assert_allclose(data["vertices"], source.vertices, atol=1e-6)  # input coordinates kept
@@ -149,3 +149,30 @@ def test_output_dir_refuses_an_empty_name_the_working_folder_and_its_parents(tmp
     with atomic_dir("out/../out2") as tmp:
         (tmp / "x").write_text("new")
     assert (work / "out2" / "x").read_text() == "new"
+
+
+
+def test_overwrite_replaces_only_a_folder_that_a_command_wrote(tmp_path):
+    """``render-demo --out <the project's folder> --overwrite`` once replaced the whole source tree."""
+    from render.errors import OutputError
+    from render.io.atomic import MARKER, atomic_dir
+
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "code.py").write_text("precious")
+    with pytest.raises(OutputError, match="no mesh4d command wrote"):
+        with atomic_dir(project, overwrite=True) as tmp:
+            (tmp / "x").write_text("new")
+    assert (project / "code.py").read_text() == "precious" and sorted(p.name for p in tmp_path.iterdir()) == ["project"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for target in (empty, tmp_path / "new"):  # an empty folder, or none: written, with the marker
+        with atomic_dir(target, overwrite=True) as tmp:
+            (tmp / "x").write_text("first")
+        assert (target / MARKER).is_file()
+    with atomic_dir(tmp_path / "new", overwrite=True) as tmp:  # an output of ours: replaced
+        (tmp / "x").write_text("second")
+    assert (tmp_path / "new" / "x").read_text() == "second"
+    with atomic_dir(project, overwrite=True, own_only=False) as tmp:  # a cache's own folder, from older code
+        (tmp / "x").write_text("cache")
+    assert not (project / "code.py").exists()

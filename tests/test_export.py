@@ -140,5 +140,5 @@ def test_atomic_dir(tmp_path):
     assert (out / "x").read_text() == "1"
     with atomic_dir(out, overwrite=True) as tmp:
         (tmp / "y").write_text("3")
-    assert sorted(p.name for p in out.iterdir()) == ["y"]
+    assert sorted(p.name for p in out.iterdir()) == [".mesh4d-output", "y"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

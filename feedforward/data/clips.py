@@ -220,7 +220,7 @@ class ClipCache:
                   "colors": seq.colors, "parts": clip.asset.parts, "stuck": clip.asset.stuck}
         if clip.normals is not None:
             arrays["normals"] = clip.normals
-        with atomic_dir(path, overwrite=True) as tmp:
+        with atomic_dir(path, overwrite=True, own_only=False) as tmp:  # its own cache, marked or older
             for name, value in arrays.items():
                 np.save(tmp / f"{name}.npy", value)
             meta = {"asset": asdict(config), "clip": asdict(self.clip_config), "fps": seq.fps,

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from ..errors import OutputError
+from ..interrupts import raise_pending
 
 
 def _umask() -> int:
@@ -37,16 +38,24 @@ def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Pat
     os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; outputs get the usual permissions
     try:
         yield tmp
+        raise_pending()  # an interrupted command writes nothing
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
 
 
+MARKER = ".mesh4d-output"
+"""The file that :func:`atomic_dir` puts into every output folder it writes: ``overwrite`` replaces only a folder
+that holds it (or an empty one). Without it, ``render-demo --out <the project's folder> --overwrite`` replaced the
+whole source tree with its four files (a review found it, the hard way)."""
+
+
 def check_output_dir(path: str | os.PathLike, overwrite: bool = False,
-                     inputs: Iterable[str | os.PathLike | None] = ()) -> Path:
+                     inputs: Iterable[str | os.PathLike | None] = (), own_only: bool = True) -> Path:
     """Refuse (:class:`OutputError`) an output folder that :func:`atomic_dir` could not or must not replace:
-    one that exists without ``overwrite``, an existing file, one that holds (or is) one of ``inputs``
+    one that exists without ``overwrite``, an existing file, a non-empty folder that no output of this project's
+    wrote (no :data:`MARKER` in it; unless not ``own_only``), one that holds (or is) one of ``inputs``
     (replacing it would delete them), the working folder, the home folder or a folder that holds either, or one
     whose nearest existing parent is not a writable folder. Commands call it before their work starts. Returns the
     absolute path, with ``.`` and ``..`` resolved (``out/..`` names the folder that holds ``out``)."""
@@ -72,6 +81,9 @@ def check_output_dir(path: str | os.PathLike, overwrite: bool = False,
         source = Path(item).absolute().resolve()
         if source == real or real in source.parents:
             raise OutputError(f"output {path} holds the input {item}; replacing it would delete it (choose another --out)")
+    if own_only and path.is_dir() and not (path / MARKER).is_file() and any(path.iterdir()):
+        raise OutputError(f"output {path} is a folder that no mesh4d command wrote (it has no {MARKER}); "
+                          "--overwrite replaces only those: choose another --out, or remove it yourself")
     check_creatable(path, "output")
     return path
 
@@ -93,14 +105,15 @@ def check_creatable(path: str | os.PathLike, what: str = "output") -> None:
 
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike, overwrite: bool = False,
-               inputs: Iterable[str | os.PathLike | None] = ()) -> Iterator[Path]:
+               inputs: Iterable[str | os.PathLike | None] = (), own_only: bool = True) -> Iterator[Path]:
     """Yield a temporary folder beside ``path``; it becomes ``path`` only if the block succeeds.
 
     An existing ``path`` is kept (:class:`OutputError`) unless ``overwrite``; then it is replaced only
     after the new folder is complete. Ctrl-C or any error leaves no partial output behind. A ``path`` that
-    holds one of ``inputs`` is refused (:func:`check_output_dir`).
+    holds one of ``inputs``, or (with ``own_only``) that holds files but no :data:`MARKER`, is refused
+    (:func:`check_output_dir`). The new folder gets the marker.
     """
-    path = check_output_dir(path, overwrite, inputs)
+    path = check_output_dir(path, overwrite, inputs, own_only)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
@@ -108,7 +121,9 @@ def atomic_dir(path: str | os.PathLike, overwrite: bool = False,
     except OSError as exc:
         raise OutputError(f"cannot create output {path}: {exc.strerror or exc}") from None
     try:
+        (tmp / MARKER).write_text("written by a mesh4d command; --overwrite may replace this folder\n")
         yield tmp
+        raise_pending()  # an interrupted command writes nothing
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
             os.replace(path, old / "previous")

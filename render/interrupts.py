@@ -1,0 +1,91 @@
+"""Ctrl-C in a command's process waits until no module is being imported.
+
+A KeyboardInterrupt raised while an extension module initialises does not unwind cleanly. Measured on the
+``refine`` command, Ctrl-C in its first seconds (imports of torch, Dr.Jit, Mitsuba and libigl) left Dr.Jit
+half-imported (a ``NameError`` later), made an import return "a result with an exception set" (``SystemError``),
+crashed the process, or was lost, so that the run went on and replaced its output. Within
+:func:`deferred_during_imports`, SIGINT that lands inside an import (a frame of importlib's on the stack) is taken
+again :data:`RETRY_S` later, until it lands outside one, where it raises KeyboardInterrupt as usual; and an output's
+last step (:mod:`render.io.atomic`, before it renames the finished output into place) takes one still waiting
+(:func:`raise_pending`), so that an interrupted command never leaves a new output behind.
+
+Only the command-line entry points use it (:func:`render.console.run_cli`): it sets the process's SIGINT handler.
+Standard library only, so that a command can install it before its first heavy import."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from contextlib import contextmanager
+from typing import Iterator
+
+RETRY_S = 0.05
+"""Seconds after which an interrupt that landed inside an import is taken again."""
+
+_retries: list[threading.Timer] = []  # the interrupt waiting for an import to end (at most one)
+
+
+def importing(frame) -> bool:
+    """Whether ``frame`` (a Python frame) runs inside an import: importlib's frames are on its stack."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _cancel() -> bool:
+    """Drop the interrupt waiting for an import, if any. -> whether there was one."""
+    waiting = bool(_retries)
+    for retry in _retries:
+        retry.cancel()
+    _retries.clear()
+    return waiting
+
+
+def _on_interrupt(signum, frame) -> None:
+    _cancel()  # (this is the retry, or a new Ctrl-C: one waits at a time)
+    if importing(frame):
+        # taken again from a timer thread: the handler runs in the main thread once more, wherever it then is
+        retry = threading.Timer(RETRY_S, lambda: retry in _retries and signal.raise_signal(signal.SIGINT))
+        retry.daemon = True
+        _retries.append(retry)
+        retry.start()
+        return
+    raise KeyboardInterrupt
+
+
+def raise_pending() -> None:
+    """Raise KeyboardInterrupt if an interrupt is waiting for an import to end (called before an output is
+    committed: the command was interrupted, so it writes nothing)."""
+    if _cancel():
+        raise KeyboardInterrupt
+
+
+@contextmanager
+def deferred_during_imports(then_ignore: bool = False) -> Iterator[bool]:
+    """Within the block, Ctrl-C that lands inside an import is taken once the import is done (module docstring).
+    A no-op outside the main thread or where SIGINT has a handler other than Python's default (a host program's
+    own). Yields whether it took effect. After the block, the default handler is back, or with ``then_ignore`` (a
+    command's process, about to exit) SIGINT is ignored, so that a second Ctrl-C does not interrupt the exit. An
+    interrupt still waiting for an import when the block ends is dropped: its work is over (an output it wrote had
+    taken it, :func:`raise_pending`)."""
+    main = threading.current_thread() is threading.main_thread()
+    if not main or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield False
+        return
+    signal.signal(signal.SIGINT, _on_interrupt)
+    try:
+        yield True
+    finally:
+        if then_ignore:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        _cancel()
+        if not then_ignore:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def ignore_further() -> None:
+    """Ignore SIGINT from now on in a command's process that is winding up after an interrupt (main thread only)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
