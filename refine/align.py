@@ -49,6 +49,33 @@ def frame0_iou(renderer, vertices: np.ndarray, camera: Camera, mask: np.ndarray)
     return silhouette_iou(alpha[0, 0], mask)
 
 
+ALIGN_FACES = 20_000
+"""A mesh of more than twice this many faces is aligned on a simplified copy of this many (quadric decimation by
+fast-simplification, after welding the seams): the similarity depends on the silhouette, not on the mesh's
+resolution, while each of the fit's 240 renders costs time in proportion to the faces (the whole fit: 55 s for a
+41k-vertex sphere and 128 s for 164k, measured)."""
+
+
+def _proxy(renderer, rest: np.ndarray):
+    """(renderer, vertices) of the mesh to fit: ``renderer``'s own, or a simplified copy (:data:`ALIGN_FACES`)."""
+    faces = renderer.faces
+    if len(faces) <= 2 * ALIGN_FACES:
+        return renderer, rest
+    import fast_simplification
+
+    from render.io.mesh import weld
+    from render.renderer import Renderer
+
+    welded = weld(rest, faces)
+    points = np.ascontiguousarray(np.asarray(rest, np.float32)[welded.first])
+    simple, simple_faces = fast_simplification.simplify(points, np.ascontiguousarray(welded.faces, np.int32),
+                                                         target_reduction=1.0 - ALIGN_FACES / len(welded.faces))
+    if len(simple_faces) == 0:  # nothing left to fit: the mesh itself, however slow
+        return renderer, rest
+    colors = np.full((len(simple), 3), 0.5, np.float32)  # the fit sees the silhouette only
+    return Renderer(simple_faces, colors, renderer.config), np.asarray(simple, np.float32)
+
+
 def _params_to_similarity(log_scale, axis_angle, translation) -> Similarity:
     from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
@@ -58,9 +85,13 @@ def _params_to_similarity(log_scale, axis_angle, translation) -> Similarity:
 
 def align_to_frame0(renderer, rest: np.ndarray, camera: Camera, mask: np.ndarray, iters: int = 60,
                     yaws=(0.0, 90.0, 180.0, 270.0), seed: int = 0) -> tuple[Similarity, float]:
-    """Fit a similarity of ``rest`` (normalised, [V, 3]) to frame 0's mask [H, W] seen by ``camera``
-    (of the same size). Returns (transform, IoU after)."""
+    """Fit a similarity of ``rest`` (normalised, [V, 3]; ``renderer`` draws its faces) to frame 0's mask [H, W] seen
+    by ``camera`` (of the same size); a large mesh is fitted on a simplified copy (:data:`ALIGN_FACES`). Returns
+    (transform, IoU after, of ``rest`` itself)."""
     from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    full, full_rest = renderer, rest
+    renderer, rest = _proxy(renderer, rest)
 
     mask_t = torch.as_tensor(np.asarray(mask, np.float32))[None]
     rest_t = torch.as_tensor(np.asarray(rest, np.float32))
@@ -101,4 +132,6 @@ def align_to_frame0(renderer, rest: np.ndarray, camera: Camera, mask: np.ndarray
         iou = frame0_iou(renderer, sim.apply(rest), camera, mask)
         if iou > best[0]:
             best = (iou, sim)
-    return best[1], best[0]
+    if renderer is full:
+        return best[1], best[0]
+    return best[1], frame0_iou(full, best[1].apply(full_rest), camera, mask)

@@ -606,6 +606,32 @@ def test_alignment_recovers_a_shifted_scaled_mesh():
     assert np.allclose(sim.invert(sim.apply(v)), v, atol=1e-5)
 
 
+def test_a_large_mesh_is_aligned_on_a_simplified_copy(monkeypatch):
+    """The fit's 240 renders cost time in proportion to the faces (128 s for a 164k-vertex sphere): a mesh of more
+    than 2 x ALIGN_FACES faces is fitted on a simplified copy, and the IoU returned is its own."""
+    from refine import align
+    from render.renderer import RenderConfig, Renderer
+
+    sphere = trimesh.creation.icosphere(4, radius=0.3)  # 5,120 faces
+    v, f = np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces, np.int32)
+    renderer = Renderer(f, np.full_like(v, 0.8), RenderConfig(spp=4))
+    cam = default_camera(64, 64)
+    truth = Similarity(1.3, None, np.array([0.1, 0.05, 0.0]))
+    _, alpha = renderer.render_numpy(truth.apply(v), cam, seed=0)
+    monkeypatch.setattr(align, "ALIGN_FACES", 500)
+    proxy, points = align._proxy(renderer, v)
+    assert proxy is not renderer and len(proxy.faces) <= 520 and len(points) < len(v) / 5
+    full_alpha = renderer.render_numpy(v, cam, seed=0)[1][0, 0]
+    assert frame0_iou(proxy, points, cam, full_alpha) > 0.95  # the same silhouette
+    fitted = []
+    real = align.frame0_iou
+    monkeypatch.setattr(align, "frame0_iou", lambda r, *a, **k: fitted.append(len(r.faces)) or real(r, *a, **k))
+    sim, after = align.align_to_frame0(renderer, v, cam, alpha[0, 0], iters=30, yaws=(0.0,))
+    assert fitted == [len(proxy.faces), len(f)]  # fitted on the copy, judged on the mesh
+    assert after > 0.9 and sim.scale == pytest.approx(1.3, rel=0.1)
+    assert after == pytest.approx(real(renderer, sim.apply(v), cam, alpha[0, 0]))
+
+
 def test_early_stopping_ends_a_stalled_run():
     v, f, c = _sphere(1)
     raw = np.repeat(v[None], 4, axis=0)  # already rigid: nothing left to improve
