@@ -197,8 +197,8 @@ def load_cameras(path: str | Path) -> list[Camera]:
     cameras = [Camera.from_dict(item) for item in items]
     for i, cam in enumerate(cameras):
         if min(cam.width, cam.height) < MIN_FILE_SIZE:
-            raise CameraError(f"camera {i} of {path} is {cam.width}x{cam.height} pixels; the videos are read at the "
-                              f"camera's size, which must be at least {MIN_FILE_SIZE} pixels a side")
+            raise CameraError(f"camera {i} of {path} is {cam.width}x{cam.height} pixels; a camera must be at least "
+                              f"{MIN_FILE_SIZE} pixels a side")
     return cameras
 
 

@@ -98,8 +98,8 @@ def main(argv: list[str]) -> int:
         raise InputError(f"--size must lie in [16, 2048], got {config.size}")
     if not (1 <= config.spp <= 1024):
         raise InputError(f"--spp must lie in [1, 1024], got {config.spp}")
-    if not (0 < config.fps <= 240):
-        raise InputError(f"--fps must lie in (0, 240], got {config.fps}")
+    if not (1 <= config.fps <= 240):  # (below 1 a clip became one frame of a 24 fps video, unlike its config)
+        raise InputError(f"--fps must lie in [1, 240], got {config.fps}")
     if not 1 <= config.max_frames <= 100_000:
         raise InputError(f"--max-frames must lie in [1, 100000], got {config.max_frames}")
     check_output_dir(config.out, config.overwrite, [config.input, config.camera])  # before any work

@@ -48,6 +48,7 @@ def test_demo_end_to_end(tmp_path):
     (["{example}", "--size", "5"], "--size"),
     (["{example}", "--spp", "0"], "--spp"),
     (["{example}", "--fps", "nan"], "--fps"),
+    (["{example}", "--fps", "1e-9"], "--fps"),  # once one frame of a 24 fps video, its config saying 1e-9
     (["{example}", "--size", "abc"], "invalid int"),
     (["{example}", "--clip", "nope"], "no clip"),
     (["{example}", "--camera", "{badcam}"], "cannot read camera"),
