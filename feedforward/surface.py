@@ -163,8 +163,10 @@ def _weights(position: np.ndarray, normals: np.ndarray, interpolated: np.ndarray
     a00, a01, a02 = gyy * n - gy * gy, gx * gy - gxy * n, gxy * gy - gx * gyy  # the adjugate (symmetric)
     a11, a12, a22 = gxx * n - gx * gx, gxy * gx - gxx * gy, gxx * gyy - gxy * gxy
     det = gxx * a00 + gxy * a01 + gx * a02
-    lx = (a00 * r[:, 0] + a01 * r[:, 1] + a02 * r[:, 2]) / det
-    ly = (a01 * r[:, 0] + a11 * r[:, 1] + a12 * r[:, 2]) / det
-    ls = (a02 * r[:, 0] + a12 * r[:, 1] + a22 * r[:, 2]) / det
-    w = uniform + (x * lx[:, None] + y * ly[:, None] + ls[:, None]) * valid
+    with np.errstate(divide="ignore", invalid="ignore"):  # det 0 (neighbours on a line, duplicate faces): the
+        # weights come out non-finite, and such a vertex is decoded instead (below)
+        lx = (a00 * r[:, 0] + a01 * r[:, 1] + a02 * r[:, 2]) / det
+        ly = (a01 * r[:, 0] + a11 * r[:, 1] + a12 * r[:, 2]) / det
+        ls = (a02 * r[:, 0] + a12 * r[:, 1] + a22 * r[:, 2]) / det
+        w = uniform + (x * lx[:, None] + y * ly[:, None] + ls[:, None]) * valid
     return w, ~np.isfinite(w).all(1) | (w < -MAX_NEGATIVE).any(1)

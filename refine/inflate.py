@@ -109,6 +109,10 @@ def _project_colors(points: np.ndarray, rgb: np.ndarray, camera: Camera) -> np.n
     return np.clip(c, 0, 1).astype(np.float32)
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
 def generate_mesh(generator: str, rgb: np.ndarray, mask: np.ndarray, timeout: float = 3600.0) -> Mesh:
     """Run an external image-to-3D generator on frame 0 (see the module docstring)."""
     from PIL import Image
@@ -123,8 +127,17 @@ def generate_mesh(generator: str, rgb: np.ndarray, mask: np.ndarray, timeout: fl
                 fn = getattr(importlib.import_module(module), function)
             except (ValueError, ImportError, AttributeError) as exc:
                 raise InputError(f"cannot import the generator {generator!r}: {exc}") from None
+            except SyntaxError as exc:
+                raise InputError(f"the generator {generator!r} failed to import: SyntaxError: {_one_line(exc)}") from None
+            except Exception as exc:  # the module's own code failed while it was imported
+                raise InputError(f"the generator {generator!r} failed to import: {type(exc).__name__}: {_one_line(exc)}") from None
+            if not callable(fn):
+                raise InputError(f"the generator {generator!r} is not a function")
             output = Path(tmp) / "mesh.glb"
-            result = fn(str(image), str(output))
+            try:
+                result = fn(str(image), str(output))
+            except (Exception, SystemExit) as exc:  # someone else's code: its failure is one line (a sys.exit too)
+                raise InputError(f"the generator {generator!r} failed: {type(exc).__name__}: {_one_line(exc)}") from None
             output = Path(result) if isinstance(result, (str, Path)) else output
         else:
             if "{image}" not in generator or "{output}" not in generator:
@@ -134,7 +147,11 @@ def generate_mesh(generator: str, rgb: np.ndarray, mask: np.ndarray, timeout: fl
                 if f"{{output}}{ext}" in generator:
                     suffix = ""
             output = Path(tmp) / f"mesh{suffix}"
-            args = [a.replace("{image}", str(image)).replace("{output}", str(output)) for a in shlex.split(generator)]
+            try:
+                words = shlex.split(generator)
+            except ValueError as exc:  # an unclosed quote
+                raise InputError(f"cannot read the generator command {generator!r}: {exc}") from None
+            args = [a.replace("{image}", str(image)).replace("{output}", str(output)) for a in words]
             try:
                 done = subprocess.run(args, capture_output=True, text=True, timeout=timeout)
             except FileNotFoundError:

@@ -126,6 +126,11 @@ def _replay_helpers(rcfg: RefineConfig) -> int:
     return replay.helper_count(rcfg.render_config(), frames=rcfg.frames_per_iter)
 
 
+FULL_MASK = 0.99
+"""A frame-0 mask that covers more of the frame than this is refused: the video has no background to separate
+the object from (a review found a grey clip taken whole as the object, the mesh scaled 7.4 times to fill it)."""
+
+
 def camera_sight(vertices: np.ndarray, camera: Camera) -> tuple[float, int]:
     """How ``camera`` sees the mesh ``vertices`` [V, 3]: the width in pixels of the mesh's bounding sphere at its
     distance (NaN where the distance is not a finite number), and how many vertices lie in front of it inside its
@@ -344,6 +349,10 @@ def load_inputs(videos: list[str], mesh_path: str | None, config: CommandConfig,
         frames, masks, info = _prepare_masks(frames, masks, config.masks, None if camera else config.decode_size, console)
         if not masks[0].any():
             raise VideoError(f"{path}: frame 0 has an empty foreground mask")
+        covered = float(np.mean(masks[0] > (127 if masks.dtype == np.uint8 else 0.5)))
+        if covered > FULL_MASK:  # no background to tell the object from: every pixel would count as the object
+            raise VideoError(f"{path}: frame 0's foreground mask covers {100 * covered:.1f}% of the frame (no black "
+                             f"background, or an alpha channel that is opaque everywhere); use --masks estimate")
         if views and len(frames) != len(views[0][1]):
             raise VideoError(f"{path} has {len(frames)} frames, {videos[0]} has {len(views[0][1])}; "
                              "multi-view videos must be synchronised")

@@ -300,6 +300,7 @@ BAD = [
     (["{video}", "--mesh", "{mesh}", "--silhouette-blur", "a,b"], "silhouette_blur"),
     (["{video}", "--mesh", "{mesh}", "--no-such-option"], "unrecognized"),
     (["{black}", "--mesh", "{mesh}"], "empty foreground"),
+    (["{grey}", "--mesh", "{mesh}", "--masks", "video"], "covers 100.0% of the frame"),  # once the object, all of it
     (["{video}", "--mesh", "{nan_mesh}"], ""),
     (["{video}", "--mesh", "{flat}"], "zero area"),
     (["{video}", "--mesh", "{mesh}", "--anchor", "foo"], "anchor"),
@@ -322,6 +323,10 @@ def test_bad_input_one_line_and_exit_2(tiny, tmp_path, capsys, argv, message):
     from PIL import Image
 
     Image.fromarray(np.zeros((SIZE, SIZE, 3), np.uint8)).save(black / "0.png")
+    grey = tmp_path / "grey"
+    grey.mkdir()
+    for i in range(2):
+        Image.fromarray(np.full((SIZE, SIZE, 3), 128, np.uint8)).save(grey / f"{i}.png")
     nan_mesh = tmp_path / "nan.obj"
     nan_mesh.write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
     flat = tmp_path / "flat.obj"  # one triangle on a line
@@ -336,7 +341,7 @@ def test_bad_input_one_line_and_exit_2(tiny, tmp_path, capsys, argv, message):
     (not_a_report / "report.json").write_text('{"frames": 3}')
     values = {"mesh": tiny / "ball.ply", "video": tiny / "ball.mp4", "corrupt": corrupt, "black": black,
               "nan_mesh": nan_mesh, "missing_dir": tmp_path / "nope", "tmp": tmp_path, "flat": flat,
-              "not_a_report": not_a_report, "far_cam": far_cam, "away_cam": away_cam}
+              "not_a_report": not_a_report, "far_cam": far_cam, "away_cam": away_cam, "grey": grey}
     args = [a.format(**values) for a in argv]
     out = tmp_path / "out"
     if args[0] != "compare":

@@ -116,10 +116,27 @@ def test_generator_command_and_python_hooks(tmp_path, monkeypatch):
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
     assert generate_mesh("python:stand_in_module:make", rgb, mask).num_vertices == 8
+    (tmp_path / "failing_module.py").write_text(textwrap.dedent("""
+        import sys
+        not_a_function = 3
+        def raises(image, output):
+            raise RuntimeError("generator exploded\\nsecond line")
+        def exits(image, output):
+            sys.exit(5)
+        def one_argument(image):
+            pass
+    """))
+    (tmp_path / "broken_module.py").write_text("raise RuntimeError('at import')\n")
+    (tmp_path / "syntax_module.py").write_text("def (:\n")
     for bad in ("no placeholders", f"{sys.executable} -c 'import sys; sys.exit(3)' {{image}} {{output}}",
-                "python:no_such_module:make", "definitely-not-a-program {image} {output}"):
-        with pytest.raises(InputError):
+                "python:no_such_module:make", "definitely-not-a-program {image} {output}",
+                # these gave tracebacks, or (sys.exit) ended refine without a word
+                "echo 'unclosed {image} {output}", "python:failing_module:raises", "python:failing_module:exits",
+                "python:failing_module:not_a_function", "python:failing_module:one_argument",
+                "python:broken_module:make", "python:syntax_module:make"):
+        with pytest.raises(InputError) as info:
             generate_mesh(bad, rgb, mask)
+        assert "\n" not in str(info.value)
 
 
 def test_refine_without_a_mesh_on_a_gradient_background(clip, tmp_path):
