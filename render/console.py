@@ -47,7 +47,8 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
     Ctrl-C is one line and exit code 130, also where a library wrapped the KeyboardInterrupt into another error
     (Dr.Jit's custom operations raise a RuntimeError caused by it); one that lands inside an import is taken once the
     import is done (:mod:`render.interrupts`), so ``main`` should import what it needs itself. With ``argv`` None (the
-    process's own command line), Ctrl-C is ignored once the command is over, while the process exits.
+    process's own command line), SIGTERM and SIGHUP are taken as Ctrl-C, and all three are ignored once the command
+    is over, while the process exits.
 
     Also flushes denormal floats to zero for the process: filtered images that are mostly black produce
     them, and they made torch's convolutions about 10x slower (0.32 s against 0.031 s per perceptual
@@ -56,7 +57,7 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
 
     own = argv is None
     try:
-        with deferred_during_imports(then_ignore=own):
+        with deferred_during_imports(process=own):
             import torch
 
             torch.set_flush_denormal(True)

@@ -62,30 +62,44 @@ def raise_pending() -> None:
         raise KeyboardInterrupt
 
 
+ENDINGS = (signal.SIGTERM, signal.SIGHUP)
+"""Signals that a command's own process (``process=True``) takes as Ctrl-C: killed while it renamed its output into
+place, it once left the half-moved folder behind."""
+
+
 @contextmanager
-def deferred_during_imports(then_ignore: bool = False) -> Iterator[bool]:
+def deferred_during_imports(process: bool = False) -> Iterator[bool]:
     """Within the block, Ctrl-C that lands inside an import is taken once the import is done (module docstring).
     A no-op outside the main thread or where SIGINT has a handler other than Python's default (a host program's
-    own). Yields whether it took effect. After the block, the default handler is back, or with ``then_ignore`` (a
-    command's process, about to exit) SIGINT is ignored, so that a second Ctrl-C does not interrupt the exit. An
-    interrupt still waiting for an import when the block ends is dropped: its work is over (an output it wrote had
-    taken it, :func:`raise_pending`)."""
+    own). Yields whether it took effect. After the block, the default handler is back. With ``process`` (the block
+    is a command's whole process), SIGTERM and SIGHUP are taken as Ctrl-C too (where nobody set a handler for them),
+    and after the block all three are ignored while the process exits, so that a second one does not interrupt the
+    exit. An interrupt still waiting for an import when the block ends is dropped: its work is over (an output it
+    wrote had taken it, :func:`raise_pending`)."""
     main = threading.current_thread() is threading.main_thread()
-    if not main or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+    # (SIGINT is ignored in a background job of a script: then only the endings)
+    taken = [signal.SIGINT] if main and signal.getsignal(signal.SIGINT) is signal.default_int_handler else []
+    taken += [s for s in ENDINGS if main and process and signal.getsignal(s) == signal.SIG_DFL]
+    if not taken:
         yield False
         return
-    signal.signal(signal.SIGINT, _on_interrupt)
+    for signum in taken:
+        signal.signal(signum, _on_interrupt)
     try:
         yield True
     finally:
-        if then_ignore:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if process:
+            for signum in taken:
+                signal.signal(signum, signal.SIG_IGN)
         _cancel()
-        if not then_ignore:
+        if not process and signal.SIGINT in taken:
             signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def ignore_further() -> None:
-    """Ignore SIGINT from now on in a command's process that is winding up after an interrupt (main thread only)."""
+    """Ignore SIGINT (and :data:`ENDINGS` where this module handles them) from now on, in a command's process that is
+    winding up after an interrupt (main thread only)."""
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for signum in (signal.SIGINT, *ENDINGS):
+            if signum == signal.SIGINT or signal.getsignal(signum) is _on_interrupt:
+                signal.signal(signum, signal.SIG_IGN)

@@ -74,7 +74,7 @@ def test_an_output_takes_a_waiting_interrupt_and_the_end_of_the_block_drops_it(t
             pytest.fail("not interrupted")
 
 
-def test_it_leaves_other_handlers_and_threads_alone_and_can_ignore_after():
+def test_it_leaves_other_handlers_and_threads_alone_and_a_process_takes_sigterm():
     own = lambda signum, frame: None  # noqa: E731
     previous = signal.signal(signal.SIGINT, own)
     try:
@@ -88,11 +88,15 @@ def test_it_leaves_other_handlers_and_threads_alone_and_can_ignore_after():
     thread.join()
     assert result == [False]
     try:
-        with deferred_during_imports(then_ignore=True):
-            pass
-        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # a process that exits: a second Ctrl-C is ignored
+        with deferred_during_imports(process=True):
+            with pytest.raises(KeyboardInterrupt):  # a command's process takes SIGTERM as Ctrl-C
+                signal.raise_signal(signal.SIGTERM)
+        for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # and then, exiting, ignores them
+            assert signal.getsignal(signum) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
 
 
 def test_run_cli_reports_interrupts_in_an_import_and_wrapped_by_a_library(tmp_path, monkeypatch, capsys):
