@@ -127,8 +127,6 @@ def generate_mesh(generator: str, rgb: np.ndarray, mask: np.ndarray, timeout: fl
                 fn = getattr(importlib.import_module(module), function)
             except (ValueError, ImportError, AttributeError) as exc:
                 raise InputError(f"cannot import the generator {generator!r}: {exc}") from None
-            except SyntaxError as exc:
-                raise InputError(f"the generator {generator!r} failed to import: SyntaxError: {_one_line(exc)}") from None
             except Exception as exc:  # the module's own code failed while it was imported
                 raise InputError(f"the generator {generator!r} failed to import: {type(exc).__name__}: {_one_line(exc)}") from None
             if not callable(fn):

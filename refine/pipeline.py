@@ -133,19 +133,17 @@ the object from (a review found a grey clip taken whole as the object, the mesh 
 
 def camera_sight(vertices: np.ndarray, camera: Camera) -> tuple[float, int]:
     """How ``camera`` sees the mesh ``vertices`` [V, 3]: the width in pixels of the mesh's bounding sphere at its
-    distance (NaN where the distance is not a finite number), and how many vertices lie in front of it inside its
-    image."""
+    distance, and how many vertices lie in front of it inside its image."""
+    import torch
+
     v = np.asarray(vertices, np.float64)
     lo, hi = v.min(0), v.max(0)
-    position = np.asarray(camera.position, np.float64)
-    with np.errstate(all="ignore"):  # a camera at 1e300: its numbers overflow, and the width says so
-        distance = float(np.linalg.norm((lo + hi) / 2 - position))
-        wide = 2 * camera.focal_px * 0.5 * float(np.linalg.norm(hi - lo)) / distance
-        rel = (v - position) @ np.stack(camera.basis()).T  # right, up, forward
-        u = 0.5 * camera.width + camera.focal_px * rel[:, 0] / rel[:, 2]
-        w = 0.5 * camera.height - camera.focal_px * rel[:, 1] / rel[:, 2]
-        inside = (rel[:, 2] > 0) & (u >= 0) & (u < camera.width) & (w >= 0) & (w < camera.height)
-    return (wide if math.isfinite(distance) else math.nan), int(inside.sum())
+    distance = float(np.linalg.norm((lo + hi) / 2 - np.asarray(camera.position)))
+    wide = math.inf if distance == 0 else camera.focal_px * float(np.linalg.norm(hi - lo)) / distance
+    uv, depth = (x.numpy() for x in camera.project(torch.from_numpy(v)))
+    inside = ((depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0)
+              & (uv[:, 1] < camera.height))
+    return wide, int(inside.sum())
 
 
 def _decode(path: Path, size: tuple[int, int], fps: float, max_frames: int, track,
@@ -349,7 +347,7 @@ def load_inputs(videos: list[str], mesh_path: str | None, config: CommandConfig,
         frames, masks, info = _prepare_masks(frames, masks, config.masks, None if camera else config.decode_size, console)
         if not masks[0].any():
             raise VideoError(f"{path}: frame 0 has an empty foreground mask")
-        covered = float(np.mean(masks[0] > (127 if masks.dtype == np.uint8 else 0.5)))
+        covered = float(np.mean(masks[0] > 127))  # (masks are uint8 here)
         if covered > FULL_MASK:  # no background to tell the object from: every pixel would count as the object
             raise VideoError(f"{path}: frame 0's foreground mask covers {100 * covered:.1f}% of the frame (no black "
                              f"background, or an alpha channel that is opaque everywhere); use --masks estimate")
@@ -427,7 +425,7 @@ def run(videos: list[str], mesh_path: str | None, config: CommandConfig | None =
 
         for i, (camera, _, _) in enumerate(inputs.views):  # the cameras of --camera, at the refinement's size
             wide = camera_sight(mesh.vertices, scaled_camera(camera, rcfg.size))[0] if camera else math.inf
-            if not wide >= 1:  # (NaN too) a camera too far to see the mesh: nothing to fit, or to align
+            if not wide >= 1:  # a camera too far to see the mesh: nothing to fit, or to align
                 raise CameraError(f"camera {i} is so far from the mesh that it would be under a pixel wide in its "
                                   f"image; check --camera (its position is in the mesh's coordinates)")
         norm = Normalization.fit(mesh.vertices)

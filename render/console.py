@@ -53,7 +53,7 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
     Also flushes denormal floats to zero for the process: filtered images that are mostly black produce
     them, and they made torch's convolutions about 10x slower (0.32 s against 0.031 s per perceptual
     distance at 128 px, measured)."""
-    from .interrupts import deferred_during_imports, ignore_further
+    from .interrupts import deferred_during_imports
 
     own = argv is None
     try:
@@ -66,10 +66,7 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        if own:
-            ignore_further()  # a second Ctrl-C while this one is reported
-        print("interrupted: no output was written", file=sys.stderr)
-        return 130
+        return _interrupted_exit()
     except MemoryError:
         print("error: out of memory; try a smaller --size or fewer frames", file=sys.stderr)
         return 2
@@ -86,10 +83,13 @@ def run_cli(main: Callable[[list[str]], int], argv: list[str] | None = None) -> 
     except Exception as exc:  # last: a wrapped interrupt, else the traceback
         if not _interrupted(exc):
             raise
-        if own:
-            ignore_further()
-        print("interrupted: no output was written", file=sys.stderr)
-        return 130
+        return _interrupted_exit()
+
+
+def _interrupted_exit() -> int:
+    # (in the process's own run, the block has already set a second Ctrl-C to be ignored while this is reported)
+    print("interrupted: no output was written", file=sys.stderr)
+    return 130
 
 
 def _interrupted(exc: BaseException) -> bool:

@@ -70,8 +70,8 @@ place, it once left the half-moved folder behind."""
 @contextmanager
 def deferred_during_imports(process: bool = False) -> Iterator[bool]:
     """Within the block, Ctrl-C that lands inside an import is taken once the import is done (module docstring).
-    A no-op outside the main thread or where SIGINT has a handler other than Python's default (a host program's
-    own). Yields whether it took effect. After the block, the default handler is back. With ``process`` (the block
+    Only in the main thread, and only for signals that have their default handlers (not a host program's own).
+    Yields whether it took effect. After the block, the default handler is back. With ``process`` (the block
     is a command's whole process), SIGTERM and SIGHUP are taken as Ctrl-C too (where nobody set a handler for them),
     and after the block all three are ignored while the process exits, so that a second one does not interrupt the
     exit. An interrupt still waiting for an import when the block ends is dropped: its work is over (an output it
@@ -94,12 +94,3 @@ def deferred_during_imports(process: bool = False) -> Iterator[bool]:
         _cancel()
         if not process and signal.SIGINT in taken:
             signal.signal(signal.SIGINT, signal.default_int_handler)
-
-
-def ignore_further() -> None:
-    """Ignore SIGINT (and :data:`ENDINGS` where this module handles them) from now on, in a command's process that is
-    winding up after an interrupt (main thread only)."""
-    if threading.current_thread() is threading.main_thread():
-        for signum in (signal.SIGINT, *ENDINGS):
-            if signum == signal.SIGINT or signal.getsignal(signum) is _on_interrupt:
-                signal.signal(signum, signal.SIG_IGN)
